@@ -1,0 +1,35 @@
+# The README's two commands: `make demo` (the main job) and `make test`.
+# Both create .venv on first use and install everything from pyproject.toml.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+OUT    ?= out
+# rerun sends no usage data from anything started here.
+export RERUN_ANALYTICS := false
+
+.PHONY: demo test lint bench install clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev,plots]'
+	-$(BIN)/rerun analytics disable >/dev/null 2>&1
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/dbmc simulate --out $(OUT)/demo.npz --plot $(OUT)/demo.png
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+test: $(STAMP) lint
+	$(BIN)/pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python -m bench
+
+clean:
+	rm -rf $(OUT) .pytest_cache .ruff_cache

@@ -1,0 +1,235 @@
+"""Gain schedules g(t) of SPEC §2 and their exact step factors (SPEC §3).
+
+Each gain gives ``phi(t, dt) = exp(-∫_t^{t+dt} g)``, the factor of the exact
+update x <- m + (x - m)·Φ with m held over the step. Φ is computed in closed
+form, split at PPT epoch ends and at PT's T̄, so it is stable for any gain.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbmc.errors import DbmcError
+
+#: Snap times within this relative distance of an epoch end or T̄ onto it.
+_SNAP = 1e-12
+
+
+@dataclass(frozen=True)
+class TBG:
+    """A time base generator ε on normalised time s = τ/T_s ∈ [0, 1]."""
+
+    name: str
+    eps: Callable[[np.ndarray], np.ndarray] = field(compare=False)
+
+    def __call__(self, s: float) -> float:
+        return float(self.eps(np.asarray(s, dtype=np.float64)))
+
+    def check(self) -> None:
+        """Reject a function that is not a TBG: ε(0)=0, ε(1)=1, ε'(0)=ε'(1)=0,
+        non-decreasing on [0, 1] (checked numerically)."""
+        s = np.linspace(0.0, 1.0, 20001)
+        try:
+            with np.errstate(all="raise"):
+                e = np.broadcast_to(np.asarray(self.eps(s), dtype=np.float64), s.shape)
+        except Exception as exc:
+            raise DbmcError(f"TBG {self.name!r} cannot be evaluated on [0, 1] ({exc})") from None
+        h = 1e-6
+        problems = []
+        if not np.all(np.isfinite(e)):
+            problems.append("it is not finite on [0, 1]")
+        if abs(e[0]) > 1e-9:
+            problems.append(f"ε(0) = {e[0]:.6g}, must be 0")
+        if abs(e[-1] - 1.0) > 1e-9:
+            problems.append(f"ε(T_s) = {e[-1]:.6g}, must be 1")
+        if abs(self(h) - self(0.0)) / h > 1e-3:
+            problems.append("ε'(0) ≠ 0")
+        if abs(self(1.0) - self(1.0 - h)) / h > 1e-3:
+            problems.append("ε'(T_s) ≠ 0")
+        if np.any(np.diff(e) < -1e-12):
+            problems.append("it decreases somewhere on (0, T_s)")
+        if problems:
+            raise DbmcError(
+                f"TBG {self.name!r} is not a time base generator: {'; '.join(problems)}. "
+                f"Use one of {', '.join(BUILTIN_TBGS)} or an expression in s with these properties"
+            )
+
+
+BUILTIN_TBGS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    # The paper's default: ε = 10 s⁶ − 24 s⁵ + 15 s⁴, ε' = 60 s³ (1 − s)².
+    "poly6": lambda s: ((10.0 * s - 24.0) * s + 15.0) * s**4,
+    # Smoothstep of degree 5: ε' = 30 s² (1 − s)².
+    "poly5": lambda s: ((6.0 * s - 15.0) * s + 10.0) * s**3,
+    # Cycloid: ε' = 1 − cos 2πs.
+    "cycloid": lambda s: s - np.sin(2.0 * np.pi * s) / (2.0 * np.pi),
+}
+
+_EXPR_NAMES = {k: getattr(np, k) for k in ("sin", "cos", "exp", "pi", "sqrt", "tanh", "log")}
+
+
+def tbg(spec: str = "poly6") -> TBG:
+    """A built-in TBG by name, or ``expr:<expression in s>`` (numpy syntax),
+    checked against the TBG properties."""
+    if spec in BUILTIN_TBGS:
+        return TBG(spec, BUILTIN_TBGS[spec])
+    if spec.startswith("expr:"):
+        text = spec[5:]
+        try:
+            code = compile(text, "<tbg>", "eval")
+        except SyntaxError as exc:
+            raise DbmcError(f"TBG expression {text!r} is not valid ({exc.msg})") from None
+        bad = [n for n in code.co_names if n not in _EXPR_NAMES and n != "s"]
+        if bad:
+            raise DbmcError(
+                f"TBG expression {text!r} uses unknown name(s) {bad}; use s and "
+                f"{', '.join(sorted(_EXPR_NAMES))}"
+            )
+
+        def eps(s: np.ndarray) -> np.ndarray:
+            return eval(code, {"__builtins__": {}}, {**_EXPR_NAMES, "s": s})
+
+        t = TBG(spec, eps)
+        t.check()
+        return t
+    raise DbmcError(f"unknown TBG {spec!r}; use one of {', '.join(BUILTIN_TBGS)} or 'expr:<expression in s>'")
+
+
+class Gain:
+    """A gain schedule: ``rate(t)`` is g(t), ``phi(t, dt)`` the exact factor."""
+
+    kind: str
+
+    def rate(self, t: float) -> float:
+        raise NotImplementedError
+
+    def phi(self, t: float, dt: float) -> float:
+        raise NotImplementedError
+
+    def epoch(self, t: float) -> int:
+        """Index of the PPT epoch containing t (0 for the other gains)."""
+        return 0
+
+    def params(self) -> dict[str, float | int | str]:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Nominal(Gain):
+    eta: float
+    kind: str = "nominal"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.eta) and self.eta > 0):
+            raise DbmcError(f"nominal gain eta = {self.eta} must be a finite number > 0")
+
+    def rate(self, t: float) -> float:
+        return self.eta
+
+    def phi(self, t: float, dt: float) -> float:
+        return math.exp(-self.eta * dt)
+
+    def params(self) -> dict[str, float | int | str]:
+        return {"kind": self.kind, "eta": self.eta}
+
+
+@dataclass(frozen=True)
+class PPT(Gain):
+    """g(t) = ε'(τ) / (1 − ε(τ) + δ), τ = t − k·T_s, restarted every epoch."""
+
+    Ts: float
+    delta: float
+    generator: TBG = field(default_factory=lambda: tbg("poly6"))
+    kind: str = "ppt"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.Ts) and self.Ts > 0):
+            raise DbmcError(f"PPT epoch length Ts = {self.Ts} must be > 0")
+        if not (math.isfinite(self.delta) and self.delta > 0):
+            raise DbmcError(f"PPT delta = {self.delta} must be > 0 (e.g. 1e-4)")
+
+    def epoch(self, t: float) -> int:
+        k = math.floor(t / self.Ts)
+        if (k + 1) * self.Ts - t <= _SNAP * max(1.0, abs(t)):
+            k += 1
+        return k
+
+    def rate(self, t: float) -> float:
+        k = self.epoch(t)
+        s = (t - k * self.Ts) / self.Ts
+        h = 1e-7
+        de = (self.generator(min(1.0, s + h)) - self.generator(max(0.0, s - h))) / (
+            (min(1.0, s + h) - max(0.0, s - h)) * self.Ts
+        )
+        return de / (1.0 - self.generator(s) + self.delta)
+
+    def phi(self, t: float, dt: float) -> float:
+        end = t + dt
+        out = 1.0
+        k = self.epoch(t)
+        while True:
+            epoch_end = (k + 1) * self.Ts
+            last = end <= epoch_end * (1.0 + _SNAP)
+            seg_end = end if last else epoch_end
+            s0 = min(1.0, max(0.0, (t - k * self.Ts) / self.Ts))
+            s1 = min(1.0, max(0.0, (seg_end - k * self.Ts) / self.Ts))
+            one = 1.0 + self.delta
+            out *= (one - self.generator(s1)) / (one - self.generator(s0))
+            if last:
+                return out
+            t, k = epoch_end, k + 1
+
+    def params(self) -> dict[str, float | int | str]:
+        return {"kind": self.kind, "Ts": self.Ts, "delta": self.delta, "tbg": self.generator.name}
+
+
+@dataclass(frozen=True)
+class PT(Gain):
+    """g(t) = γ + 2(1+h)/(T̄ − t) on [0, T̄), 0 after: exact convergence at T̄."""
+
+    Tbar: float
+    h: int
+    gamma: float
+    kind: str = "pt"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.Tbar) and self.Tbar > 0):
+            raise DbmcError(f"PT settling time Tbar = {self.Tbar} must be > 0")
+        if int(self.h) != self.h or self.h <= 1:
+            raise DbmcError(f"PT exponent h = {self.h} must be an integer > 1 (e.g. 2 or 20)")
+        if not (math.isfinite(self.gamma) and self.gamma > 0):
+            raise DbmcError(f"PT gamma = {self.gamma} must be > 0")
+
+    def _reached(self, t: float) -> bool:
+        return t >= self.Tbar * (1.0 - _SNAP)
+
+    def rate(self, t: float) -> float:
+        if self._reached(t):
+            return 0.0
+        return self.gamma + 2.0 * (1 + self.h) / (self.Tbar - t)
+
+    def phi(self, t: float, dt: float) -> float:
+        if self._reached(t):
+            return 1.0
+        end = t + dt
+        if self._reached(end):
+            return 0.0
+        return ((self.Tbar - end) / (self.Tbar - t)) ** (2 + 2 * self.h) * math.exp(-self.gamma * dt)
+
+    def params(self) -> dict[str, float | int | str]:
+        return {"kind": self.kind, "Tbar": self.Tbar, "h": int(self.h), "gamma": self.gamma}
+
+
+def from_params(p: dict[str, object]) -> Gain:
+    """Rebuild a gain from ``Gain.params()`` (used by agents from their config)."""
+    kind = p.get("kind")
+    if kind == "nominal":
+        return Nominal(float(p["eta"]))  # type: ignore[arg-type]
+    if kind == "ppt":
+        return PPT(float(p["Ts"]), float(p["delta"]), tbg(str(p.get("tbg", "poly6"))))  # type: ignore[arg-type]
+    if kind == "pt":
+        return PT(float(p["Tbar"]), int(p["h"]), float(p["gamma"]))  # type: ignore[arg-type]
+    raise DbmcError(f"unknown protocol {kind!r}; use nominal, ppt or pt")

@@ -1,0 +1,424 @@
+"""The scenario schema, shared by ``dbmc simulate`` and ``dbmc launch``.
+
+A scenario is data (TOML): graph, protocol, sources, initial states, link
+model, perturbation, timeline and run settings. ``from_dict`` validates it:
+unknown keys and out-of-range values are errors that name the key. Every key
+can be overridden as ``section.key=value`` (see ``override``). The README
+documents every key; ``SCHEMA`` below is the one place they are declared.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import networkx as nx
+import numpy as np
+
+from dbmc import gains, graphs
+from dbmc.errors import DbmcError
+from dbmc.links import LinkOverride, Links, build_links
+from dbmc.perturb import KINDS as PERTURBATION_KINDS
+from dbmc.perturb import PerturbationSpec
+from dbmc.topology import Topology, compile_graph
+from dbmc.truth import Truth
+
+GRAPH_KINDS = ("rgg", "line", "grid", "file")
+PROTOCOLS = ("nominal", "ppt", "pt")
+INITIAL_KINDS = ("overestimate", "uniform", "given")
+CLOCKS = ("lockstep", "realtime")
+RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+@dataclass
+class GraphSpec:
+    kind: str = "rgg"
+    n: int = 500
+    width: float = 4.0
+    height: float = 1.0
+    radius: float = 0.25
+    max_tries: int = 100
+    seed: int = 1
+    rows: int = 10
+    cols: int = 10
+    spacing: float = 1.0
+    path: str = ""
+
+
+@dataclass
+class ProtocolSpec:
+    kind: str = "ppt"
+    eta: float = 1.0 + 1e-8
+    Ts: float = 4.0
+    delta: float = 1e-4
+    tbg: str = "poly6"
+    Tbar: float = 4.0
+    h: int = 2
+    gamma: float = 1.0
+    absolute: bool = False
+
+
+@dataclass
+class InitialSpec:
+    kind: str = "overestimate"
+    a: float = 10.0
+    low: float = 0.0
+    high: float = 10.0
+    values: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class LinkSpec:
+    delay: int = 0
+    jitter: int = 0
+    loss: float = 0.0
+    overrides: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass
+class EventSpec:
+    t: float
+    sources: list[str] | None = None
+    perturbation: bool | None = None
+
+
+@dataclass
+class RunSpec:
+    duration: float = 60.0
+    dt: float = 0.01
+    clock: str = "lockstep"
+    speed: float = 1.0
+    run_id: str = "demo"
+    procs: int = 0
+    record_budget_mb: float = 256.0
+
+
+@dataclass
+class Scenario:
+    name: str = "unnamed"
+    description: str = ""
+    seed: int = 0
+    sources: list[str] = field(default_factory=lambda: ["1"])
+    graph: GraphSpec = field(default_factory=GraphSpec)
+    protocol: ProtocolSpec = field(default_factory=ProtocolSpec)
+    initial: InitialSpec = field(default_factory=InitialSpec)
+    links: LinkSpec = field(default_factory=LinkSpec)
+    perturbation: PerturbationSpec = field(default_factory=PerturbationSpec)
+    timeline: list[EventSpec] = field(default_factory=list)
+    run: RunSpec = field(default_factory=RunSpec)
+
+    def gain(self) -> gains.Gain:
+        p = self.protocol
+        if p.kind == "nominal":
+            return gains.Nominal(p.eta)
+        if p.kind == "ppt":
+            return gains.PPT(p.Ts, p.delta, gains.tbg(p.tbg))
+        return gains.PT(p.Tbar, p.h, p.gamma)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (JSON/TOML-able), the inverse of ``from_dict``."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "timeline":
+                out[f.name] = [{k: w for k, w in e.__dict__.items() if w is not None} for e in v]
+            elif hasattr(v, "__dataclass_fields__"):
+                out[f.name] = dict(v.__dict__)
+            else:
+                out[f.name] = v
+        return out
+
+
+_SECTIONS = {
+    "graph": GraphSpec,
+    "protocol": ProtocolSpec,
+    "initial": InitialSpec,
+    "links": LinkSpec,
+    "perturbation": PerturbationSpec,
+    "run": RunSpec,
+}
+_TOP = {"name": str, "description": str, "seed": int, "sources": list}
+
+
+def _check_type(where: str, value: Any, default: Any) -> Any:
+    want = type(default)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if want is bool and not isinstance(value, bool):
+        raise DbmcError(f"scenario key {where}: expected true or false, got {value!r}")
+    if want is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise DbmcError(f"scenario key {where}: expected a whole number, got {value!r}")
+    if want is float and not isinstance(value, float):
+        raise DbmcError(f"scenario key {where}: expected a number, got {value!r}")
+    if want is str and not isinstance(value, str):
+        raise DbmcError(f"scenario key {where}: expected a string, got {value!r}")
+    if want in (list, dict) and not isinstance(value, want):
+        raise DbmcError(f"scenario key {where}: expected a {want.__name__}, got {value!r}")
+    return value
+
+
+def _section(name: str, cls: type, data: Any) -> Any:
+    if not isinstance(data, dict):
+        raise DbmcError(f"scenario section [{name}] must be a table, got {data!r}")
+    default = cls()
+    known = {f.name for f in fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in known:
+            raise DbmcError(
+                f"scenario key {name}.{key} is unknown; known keys in [{name}]: {', '.join(sorted(known))}"
+            )
+        kwargs[key] = _check_type(f"{name}.{key}", value, getattr(default, key))
+    try:
+        return cls(**kwargs)
+    except DbmcError as exc:
+        raise DbmcError(f"scenario section [{name}]: {exc}") from None
+
+
+def _positive(where: str, v: float) -> None:
+    if not (math.isfinite(v) and v > 0):
+        raise DbmcError(f"scenario key {where} = {v} must be a finite number > 0")
+
+
+def from_dict(data: dict[str, Any]) -> Scenario:
+    """Validate plain data (e.g. parsed TOML) into a Scenario."""
+    if not isinstance(data, dict):
+        raise DbmcError("a scenario must be a table of keys")
+    kw: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in _SECTIONS:
+            kw[key] = _section(key, _SECTIONS[key], value)
+        elif key == "timeline":
+            if not isinstance(value, list):
+                raise DbmcError("scenario key timeline must be a list of [[timeline]] tables")
+            kw[key] = [_event(i, e) for i, e in enumerate(value)]
+        elif key in _TOP:
+            kw[key] = _check_type(key, value, _TOP[key]())
+        else:
+            known = sorted([*_SECTIONS, *_TOP, "timeline"])
+            raise DbmcError(f"scenario key {key} is unknown; known top-level keys: {', '.join(known)}")
+    sc = Scenario(**kw)
+    sc.sources = [str(s) for s in sc.sources]
+    _validate(sc)
+    return sc
+
+
+def _event(i: int, e: Any) -> EventSpec:
+    where = f"timeline[{i}]"
+    if not isinstance(e, dict) or "t" not in e:
+        raise DbmcError(f"scenario {where} needs a time t (e.g. t = 380.0)")
+    unknown = set(e) - {"t", "sources", "perturbation"}
+    if unknown:
+        raise DbmcError(
+            f"scenario key {where}.{sorted(unknown)[0]} is unknown; an event has t, sources, perturbation"
+        )
+    t = e["t"]
+    if isinstance(t, bool) or not isinstance(t, int | float) or not (math.isfinite(t) and t >= 0):
+        raise DbmcError(f"scenario key {where}.t = {t!r} must be a time >= 0")
+    sources = e.get("sources")
+    if sources is not None:
+        sources = [str(s) for s in _check_type(f"{where}.sources", sources, [])]
+    pert = e.get("perturbation")
+    if pert is not None:
+        if isinstance(pert, str) and pert in ("on", "off"):
+            pert = pert == "on"
+        pert = _check_type(f"{where}.perturbation", pert, True)
+    if sources is None and pert is None:
+        raise DbmcError(f"scenario {where} changes nothing; give sources or perturbation = on/off")
+    return EventSpec(float(t), sources, pert)
+
+
+def _validate(sc: Scenario) -> None:
+    g, p, ini, lk, r = sc.graph, sc.protocol, sc.initial, sc.links, sc.run
+    _choice("graph.kind", g.kind, GRAPH_KINDS)
+    _choice("protocol.kind", p.kind, PROTOCOLS)
+    _choice("initial.kind", ini.kind, INITIAL_KINDS)
+    _choice("run.clock", r.clock, CLOCKS)
+    _choice("perturbation.kind", sc.perturbation.kind, PERTURBATION_KINDS)
+    if g.kind == "file" and not g.path:
+        raise DbmcError("scenario key graph.path is empty; graph.kind = 'file' needs a graph file")
+    if g.kind in ("rgg", "line") and g.n < 2:
+        raise DbmcError(f"scenario key graph.n = {g.n} must be >= 2")
+    for key in ("width", "height", "radius", "spacing"):
+        _positive(f"graph.{key}", getattr(g, key))
+    if g.max_tries < 1:
+        raise DbmcError(f"scenario key graph.max_tries = {g.max_tries} must be >= 1")
+    for key in ("duration", "dt", "speed"):
+        _positive(f"run.{key}", getattr(r, key))
+    _positive("run.record_budget_mb", r.record_budget_mb)
+    if r.procs < 0:
+        raise DbmcError(f"scenario key run.procs = {r.procs} must be >= 0 (0 = one per core)")
+    if not RUN_ID.match(r.run_id):
+        raise DbmcError(
+            f"scenario key run.run_id = {r.run_id!r}: use letters, digits, _ . - only "
+            f"(it becomes a Zenoh key chunk)"
+        )
+    if ini.kind == "overestimate" and not (math.isfinite(ini.a) and ini.a >= 0):
+        raise DbmcError(f"scenario key initial.a = {ini.a} must be >= 0")
+    if ini.kind == "uniform" and not (ini.low <= ini.high):
+        raise DbmcError(f"scenario keys initial.low = {ini.low} > initial.high = {ini.high}")
+    try:
+        sc.gain()
+    except DbmcError as exc:
+        raise DbmcError(f"scenario section [protocol]: {exc}") from None
+    for key in ("delay", "jitter"):
+        if getattr(lk, key) < 0:
+            raise DbmcError(f"scenario key links.{key} = {getattr(lk, key)} must be >= 0 rounds")
+    if not (0.0 <= lk.loss < 1.0):
+        raise DbmcError(f"scenario key links.loss = {lk.loss} must be in [0, 1)")
+    for i, ov in enumerate(lk.overrides):
+        _link_override(i, ov)
+    for i, e in enumerate(sc.timeline):
+        if e.t > r.duration:
+            raise DbmcError(f"scenario key timeline[{i}].t = {e.t} is after run.duration = {r.duration}")
+
+
+def _choice(where: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise DbmcError(f"scenario key {where} = {value!r} is unknown; use one of {', '.join(allowed)}")
+
+
+def _link_override(i: int, ov: Any) -> LinkOverride:
+    where = f"links.overrides[{i}]"
+    allowed = {"from", "to", "delay", "jitter", "loss", "both"}
+    if not isinstance(ov, dict) or "from" not in ov or "to" not in ov:
+        raise DbmcError(f"scenario {where} needs 'from' and 'to' node ids")
+    unknown = set(ov) - allowed
+    if unknown:
+        raise DbmcError(f"scenario key {where}.{sorted(unknown)[0]} is unknown; use {sorted(allowed)}")
+    return LinkOverride(
+        str(ov["from"]),
+        str(ov["to"]),
+        ov.get("delay"),
+        ov.get("jitter"),
+        ov.get("loss"),
+        bool(ov.get("both", True)),
+    )
+
+
+def parse_toml(text: str, name: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise DbmcError(f"{name}: not valid TOML ({exc})") from None
+
+
+def override(data: dict[str, Any], assignment: str) -> None:
+    """Apply ``section.key=value`` (value in TOML syntax, bare words are strings)."""
+    if "=" not in assignment:
+        raise DbmcError(f"override {assignment!r} must look like section.key=value (e.g. protocol.Ts=2)")
+    path, raw = assignment.split("=", 1)
+    keys = path.strip().split(".")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    node = data
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise DbmcError(f"override {assignment!r}: {k} is not a section")
+    node[keys[-1]] = value
+
+
+def build_graph(spec: GraphSpec, file_text: str | None = None, file_name: str = "") -> nx.Graph:
+    """The scenario's graph (``file_text`` is the graph file's content for kind 'file')."""
+    if spec.kind == "rgg":
+        return graphs.random_geometric(
+            spec.n, spec.width, spec.height, spec.radius, spec.seed, spec.max_tries
+        )
+    if spec.kind == "line":
+        return graphs.line(spec.n, spec.spacing)
+    if spec.kind == "grid":
+        return graphs.grid(spec.rows, spec.cols, spec.spacing)
+    assert file_text is not None, "graph.kind = 'file' needs the file's text"
+    suffix = "." + file_name.rsplit(".", 1)[-1] if "." in file_name else ""
+    return graphs.parse(file_text, suffix, file_name)
+
+
+def build_links_for(sc: Scenario, topo: Topology) -> Links:
+    lk = sc.links
+    overrides = [_link_override(i, ov) for i, ov in enumerate(lk.overrides)]
+    return build_links(topo, lk.delay, lk.jitter, lk.loss, sc.seed, overrides)
+
+
+def initial_states(sc: Scenario, topo: Topology, truth: Truth) -> np.ndarray:
+    """x(0): ``overestimate`` x* + U[0, a], ``uniform`` U[low, high], or
+    ``given`` values (nodes not listed start at x* + a); sources at 0."""
+    ini = sc.initial
+    rng = np.random.default_rng(sc.seed)
+    if ini.kind == "overestimate":
+        x = truth.x_star + rng.uniform(0.0, ini.a, topo.n)
+    elif ini.kind == "uniform":
+        x = rng.uniform(ini.low, ini.high, topo.n)
+    else:
+        x = truth.x_star + ini.a
+        for node, v in ini.values.items():
+            if str(node) not in topo.index:
+                raise DbmcError(f"scenario key initial.values.{node}: no node {node!r} in the graph")
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise DbmcError(f"scenario key initial.values.{node} = {v!r} must be a finite number")
+            x[topo.index[str(node)]] = float(v)
+    x[topo.mask(tuple(truth.sources))] = 0.0
+    return x
+
+
+def compile_scenario(sc: Scenario, g: nx.Graph) -> Topology:
+    """Check the graph against the scenario's sources and timeline, compile it."""
+    graphs.check_sources(g, sc.sources)
+    for i, e in enumerate(sc.timeline):
+        if e.sources is not None:
+            try:
+                graphs.check_sources(g, e.sources)
+            except DbmcError as exc:
+                raise DbmcError(f"scenario timeline[{i}] (t = {e.t}): {exc}") from None
+    return compile_graph(g)
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """Everything a runner needs, built once from a scenario and its graph."""
+
+    scenario: Scenario
+    graph: nx.Graph
+    topo: Topology
+    truth: Truth
+    gain: gains.Gain
+    x0: np.ndarray
+    links: Links
+    events: tuple[Any, ...]  # dbmc.simulate.Event
+    rounds: int
+
+
+def prepare(sc: Scenario, g: nx.Graph) -> Prepared:
+    """Compile, compute the truth, draw x(0) and the links, lay the timeline
+    out in rounds (perturbation on from round 0 when the scenario has one)."""
+    from dbmc import truth as truth_mod
+    from dbmc.simulate import Event, event_round, n_rounds
+
+    topo = compile_scenario(sc, g)
+    tr = truth_mod.compute(topo, graphs.check_sources(g, sc.sources))
+    dt = sc.run.dt
+    events = [Event(0, None, True)] if sc.perturbation.active else []
+    for e in sorted(sc.timeline, key=lambda e: e.t):
+        srcs = graphs.check_sources(g, e.sources) if e.sources is not None else None
+        if e.perturbation and not sc.perturbation.active:
+            raise DbmcError(
+                f"scenario timeline event at t = {e.t} switches the perturbation on, but "
+                f"perturbation.kind = 'none'; set perturbation.kind to sinusoid or piecewise"
+            )
+        events.append(Event(event_round(e.t, dt), srcs, e.perturbation))
+    return Prepared(
+        sc,
+        g,
+        topo,
+        tr,
+        sc.gain(),
+        initial_states(sc, topo, tr),
+        build_links_for(sc, topo),
+        tuple(events),
+        n_rounds(sc.run.duration, dt),
+    )

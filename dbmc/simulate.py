@@ -1,0 +1,238 @@
+"""The reference simulator: lockstep semantics of DESIGN.md over all nodes.
+
+Round k is sim time k·Δ. Step k computes round k+1 from what every receiver
+holds at step k (``dbmc.links.DelayLine``), the weights w(t_k) and Φ(t_k, Δ),
+with the one kernel (``dbmc.kernel``). Timeline events apply at round
+ceil(t/Δ): a source change pins the new sources to 0 from that round on and
+re-bases the errors on the new truth; a perturbation event switches the
+time-varying weights on or off.
+
+Recording: per round, the largest and smallest error (so V+, V−, max|e| and
+every check use every round); full state vectors every ``stride`` rounds,
+with ``stride`` chosen so they stay within a memory budget.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dbmc import truth as truth_mod
+from dbmc.gains import Gain
+from dbmc.kernel import Kernel
+from dbmc.links import DelayLine, Links
+from dbmc.perturb import Perturbation, PerturbationSpec
+from dbmc.topology import Topology
+from dbmc.truth import Truth
+
+
+def event_round(t: float, dt: float) -> int:
+    """The round at which an event at sim time t takes effect."""
+    return max(0, math.ceil(t / dt - 1e-9))
+
+
+def n_rounds(duration: float, dt: float) -> int:
+    return max(1, round(duration / dt))
+
+
+@dataclass(frozen=True)
+class Event:
+    """Timeline event at round ``round``: new source set and/or perturbation on/off."""
+
+    round: int
+    sources: tuple[str, ...] | None = None
+    perturbation: bool | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """A stretch of the run with one source set and one perturbation state."""
+
+    start: int  # first round
+    end: int  # last round (inclusive)
+    sources: tuple[str, ...]
+    truth: Truth
+    perturbed: bool
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    topo: Topology
+    gain: Gain
+    dt: float
+    x0: np.ndarray  # (n,) initial states
+    max_e: np.ndarray  # (rounds+1,) max_i e_i per round
+    min_e: np.ndarray  # (rounds+1,) min_i e_i per round
+    rec_rounds: np.ndarray  # (T,) recorded rounds
+    rec_x: np.ndarray  # (T, n) states at recorded rounds
+    segments: tuple[Segment, ...]
+    bounds: tuple[np.ndarray, np.ndarray] | None  # per-slot (w_min, w_max) when perturbed
+
+    @property
+    def rounds(self) -> int:
+        return len(self.max_e) - 1
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(len(self.max_e)) * self.dt
+
+    @property
+    def v_plus(self) -> np.ndarray:
+        return np.maximum(0.0, self.max_e)
+
+    @property
+    def v_minus(self) -> np.ndarray:
+        return np.maximum(0.0, -self.min_e)
+
+    @property
+    def max_abs(self) -> np.ndarray:
+        return np.maximum(self.v_plus, self.v_minus)
+
+
+class Simulation:
+    """All nodes stepped together; ``step()`` advances one round."""
+
+    def __init__(
+        self,
+        topo: Topology,
+        gain: Gain,
+        sources: Sequence[str],
+        x0: np.ndarray,
+        dt: float,
+        links: Links | None = None,
+        perturbation: PerturbationSpec | None = None,
+        absolute: bool = False,
+    ) -> None:
+        self.topo, self.gain, self.dt, self.absolute = topo, gain, dt, absolute
+        self.k = 0
+        self.x = np.array(x0, dtype=np.float64)
+        self.kernel = Kernel(topo.indptr)
+        self.links = links
+        ideal = links is None or links.ideal
+        if ideal:
+            self._history = self.x.reshape(1, -1)  # a view: round k is x itself
+            self.delay_line = DelayLine(_ideal_links(topo), topo.src)
+        else:
+            self._history = np.empty((links.d_max + 1, topo.n))
+            self.delay_line = DelayLine(links, topo.src)
+        spec = perturbation or PerturbationSpec()
+        self.perturbation = Perturbation(spec, topo.weight, topo.link_keys if spec.active else topo.weight)
+        self.perturbed = False
+        self.set_sources(sources)
+
+    def set_sources(self, sources: Sequence[str]) -> None:
+        self.sources = tuple(sources)
+        self.source_index = np.flatnonzero(self.topo.mask(self.sources))
+        self.x[self.source_index] = 0.0
+
+    def weights(self, t: float) -> np.ndarray:
+        return self.perturbation.weights(t) if self.perturbed else self.topo.weight
+
+    def step(self) -> None:
+        k, dt = self.k, self.dt
+        t = k * dt
+        if self._history.base is not self.x:
+            self._history[k % len(self._history)] = self.x
+        received = self.delay_line.advance(k, self._history)
+        self.kernel.step(
+            self.x, received, self.weights(t), self.gain.phi(t, dt), self.source_index, self.absolute
+        )
+        self.k = k + 1
+
+
+def _ideal_links(topo: Topology) -> Links:
+    z = np.zeros(topo.n_slots, dtype=np.int64)
+    return Links(z, z, np.zeros(topo.n_slots), np.zeros(topo.n_slots, dtype=np.uint64), 0)
+
+
+def run(
+    sim: Simulation,
+    rounds: int,
+    events: Sequence[Event] = (),
+    budget_bytes: float = 256e6,
+    progress: Callable[[int], None] | None = None,
+) -> Result:
+    """Run ``rounds`` steps from the simulation's current state, applying
+    ``events``; ``progress(k)`` is called every few hundred rounds."""
+    topo = sim.topo
+    stride = max(1, math.ceil((rounds + 1) * topo.n * 8 / budget_bytes))
+    rec_rounds = np.unique(np.r_[np.arange(0, rounds + 1, stride), rounds])
+    rec_x = np.empty((len(rec_rounds), topo.n))
+    max_e = np.empty(rounds + 1)
+    min_e = np.empty(rounds + 1)
+    by_round: dict[int, list[Event]] = {}
+    for ev in events:
+        by_round.setdefault(ev.round, []).append(ev)
+    truths: dict[tuple[str, ...], Truth] = {}
+
+    def truth_for(srcs: tuple[str, ...]) -> Truth:
+        if srcs not in truths:
+            truths[srcs] = truth_mod.compute(topo, srcs)
+        return truths[srcs]
+
+    segments: list[Segment] = []
+    seg_start = 0
+    current = truth_for(sim.sources)
+    x0 = sim.x.copy()
+    e = np.empty(topo.n)
+    r_i = 0
+    every = max(1, min(500, rounds // 200))
+    for k in range(rounds + 1):
+        changed = False
+        for ev in by_round.get(k, ()):
+            if ev.sources is not None and tuple(ev.sources) != sim.sources:
+                changed = True
+            if ev.perturbation is not None and ev.perturbation != sim.perturbed:
+                changed = True
+        if changed and k > seg_start:
+            segments.append(Segment(seg_start, k - 1, sim.sources, current, sim.perturbed))
+            seg_start = k
+        for ev in by_round.get(k, ()):
+            if ev.sources is not None:
+                sim.set_sources(ev.sources)
+                current = truth_for(sim.sources)
+            if ev.perturbation is not None:
+                sim.perturbed = ev.perturbation
+        np.subtract(sim.x, current.x_star, out=e)
+        max_e[k], min_e[k] = e.max(), e.min()
+        if r_i < len(rec_rounds) and rec_rounds[r_i] == k:
+            rec_x[r_i] = sim.x
+            r_i += 1
+        if k < rounds:
+            sim.step()
+        if progress is not None and (k % every == 0 or k == rounds):
+            progress(k)
+    segments.append(Segment(seg_start, rounds, sim.sources, current, sim.perturbed))
+    perturbed = any(s.perturbed for s in segments)
+    return Result(
+        topo,
+        sim.gain,
+        sim.dt,
+        x0,
+        max_e,
+        min_e,
+        rec_rounds,
+        rec_x,
+        tuple(segments),
+        sim.perturbation.bounds if perturbed else None,
+    )
+
+
+def reference(p: Any, progress: Callable[[int], None] | None = None) -> Result:
+    """Run the reference simulator on a ``dbmc.scenario.Prepared`` scenario."""
+    sc = p.scenario
+    sim = Simulation(
+        p.topo,
+        p.gain,
+        p.truth.sources,
+        p.x0,
+        sc.run.dt,
+        p.links,
+        sc.perturbation,
+        sc.protocol.absolute,
+    )
+    return run(sim, p.rounds, p.events, sc.run.record_budget_mb * 1e6, progress)

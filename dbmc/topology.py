@@ -1,0 +1,86 @@
+"""A graph compiled to arrays: the form the kernel, the truth and the
+simulator work on.
+
+Directed *slots*: each undirected edge {i, j} gives two slots, j -> i and
+i -> j. Slots are sorted by receiver, so the incoming slots of node i are
+``indptr[i]:indptr[i+1]`` and ``np.minimum.reduceat(values, indptr[:-1])``
+gives one minimum per node.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import networkx as nx
+import numpy as np
+
+from dbmc import counter_rng
+
+
+@dataclass(frozen=True, eq=False)
+class Topology:
+    ids: tuple[str, ...]
+    indptr: np.ndarray  # (n+1,) int64
+    src: np.ndarray  # (slots,) sender index
+    dst: np.ndarray  # (slots,) receiver index
+    weight: np.ndarray  # (slots,) nominal weight w_ij of slot j -> i
+    pos: np.ndarray | None = None  # (n, 2) or None
+    index: dict[str, int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "index", {s: i for i, s in enumerate(self.ids)})
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+    @property
+    def n_slots(self) -> int:
+        return len(self.src)
+
+    @property
+    def n_edges(self) -> int:
+        return len(self.src) // 2
+
+    @cached_property
+    def node_hashes(self) -> np.ndarray:
+        return np.array([counter_rng.node_hash(s) for s in self.ids], dtype=np.uint64)
+
+    @cached_property
+    def link_keys(self) -> np.ndarray:
+        """Stable per-slot keys for counter-based draws (loss, jitter, perturbation)."""
+        h = self.node_hashes
+        return counter_rng.link_keys(h[self.src], h[self.dst])
+
+    def neighbours(self, i: int) -> np.ndarray:
+        return self.src[self.indptr[i] : self.indptr[i + 1]]
+
+    def mask(self, nodes: tuple[str, ...] | list[str]) -> np.ndarray:
+        m = np.zeros(self.n, dtype=bool)
+        m[[self.index[s] for s in nodes]] = True
+        return m
+
+
+def compile_graph(g: nx.Graph) -> Topology:
+    """Compile a checked graph (see ``dbmc.graphs``) to a Topology, nodes in
+    the graph's order. O(|V| + |E| log |E|)."""
+    ids = tuple(str(v) for v in g.nodes)
+    index = {s: i for i, s in enumerate(ids)}
+    m = g.number_of_edges()
+    u = np.empty(m, dtype=np.int64)
+    v = np.empty(m, dtype=np.int64)
+    w = np.empty(m, dtype=np.float64)
+    for k, (a, b, d) in enumerate(g.edges(data="weight")):
+        u[k], v[k], w[k] = index[str(a)], index[str(b)], d
+    src = np.concatenate([u, v])
+    dst = np.concatenate([v, u])
+    weight = np.concatenate([w, w])
+    order = np.lexsort((src, dst))
+    src, dst, weight = src[order], dst[order], weight[order]
+    indptr = np.zeros(len(ids) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(dst, minlength=len(ids)), out=indptr[1:])
+    pos = None
+    if all("pos" in g.nodes[s] for s in g.nodes):
+        pos = np.array([g.nodes[s]["pos"] for s in g.nodes], dtype=np.float64)
+    return Topology(ids, indptr, src.astype(np.int64), dst.astype(np.int64), weight, pos)

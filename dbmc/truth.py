@@ -1,0 +1,82 @@
+"""Ground truth of SPEC §1: distances x*, true parents P(i), effective
+diameter D(G), layers F_l, ζ and the expISS gain window (1, 1/ζ).
+
+Float ties: j is a true parent of i when |x*_j + w_ij - x*_i| <= TIE_RTOL *
+max(1, x*_i). Different summation orders of one path length differ by ulps,
+while near-collinear geometric graphs have genuine near-ties of ~1e-9, so the
+tolerance sits between the two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from dbmc.topology import Topology
+
+TIE_RTOL = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class Truth:
+    sources: tuple[str, ...]
+    x_star: np.ndarray  # (n,) shortest-path distance to the nearest source
+    parent_slot: np.ndarray  # (slots,) bool: slot j -> i has j in P(i)
+    level: np.ndarray  # (n,) l such that i is in F_l
+    diameter: int  # D(G)
+    zeta: float | None  # None when no non-source has a non-parent neighbour
+
+    @property
+    def gain_window(self) -> tuple[float, float]:
+        """Nominal gains η with expISS guaranteed: 1 < η < 1/ζ."""
+        return (1.0, float("inf") if not self.zeta else 1.0 / self.zeta)
+
+    def layers(self, topo: Topology) -> list[list[str]]:
+        """F_0 .. F_{D-1} as lists of node ids."""
+        out: list[list[str]] = [[] for _ in range(self.diameter)]
+        for i, lv in enumerate(self.level.tolist()):
+            out[lv].append(topo.ids[i])
+        return out
+
+    def parents(self, topo: Topology, node: str) -> list[str]:
+        i = topo.index[node]
+        lo, hi = topo.indptr[i], topo.indptr[i + 1]
+        return [topo.ids[j] for j in topo.src[lo:hi][self.parent_slot[lo:hi]]]
+
+
+def distances(topo: Topology, source_mask: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """Multi-source shortest-path distances (Dijkstra, O(|E| log |V|)).
+    ``weight`` per slot (default: nominal weights)."""
+    w = topo.weight if weight is None else weight
+    # csgraph walks row -> column, so rows are senders: the distance to a
+    # source along slots j -> i is what node i learns.
+    a = csr_matrix((w, (topo.src, topo.dst)), shape=(topo.n, topo.n))
+    return dijkstra(a, directed=True, indices=np.flatnonzero(source_mask), min_only=True)
+
+
+def compute(topo: Topology, sources: tuple[str, ...]) -> Truth:
+    """All truth quantities for this source set. O(|E| log |V| + D(G)·|V|)."""
+    is_source = topo.mask(sources)
+    x = distances(topo, is_source)
+    xs, xd = x[topo.src], x[topo.dst]
+    through = xs + topo.weight
+    tol = TIE_RTOL * np.maximum(1.0, xd)
+    parent = (np.abs(through - xd) <= tol) & ~is_source[topo.dst]
+
+    # Longest true-parent chain: relax along parent slots only, D(G) passes.
+    p_src, p_dst = topo.src[parent], topo.dst[parent]
+    level = np.zeros(topo.n, dtype=np.int64)
+    while True:
+        cand = np.zeros(topo.n, dtype=np.int64)
+        np.maximum.at(cand, p_dst, level[p_src] + 1)
+        new = np.maximum(level, cand)
+        if np.array_equal(new, level):
+            break
+        level = new
+
+    other = ~parent & ~is_source[topo.dst]
+    zeta = float(np.max(xd[other] / through[other])) if other.any() else None
+    return Truth(tuple(sources), x, parent, level, int(level.max()) + 1, zeta)

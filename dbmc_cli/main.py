@@ -1,0 +1,44 @@
+"""``dbmc``: one entry point, one subcommand per job."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from dbmc import __version__
+from dbmc.errors import DbmcError
+from dbmc_cli import analyze, simulate
+
+#: Subcommand modules: each has ``add_parser(subparsers)`` returning its parser
+#: and a ``run(args) -> int``.
+COMMANDS = [simulate, analyze]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dbmc",
+        description="Zenoh-based multi-process emulator of distributed biased min-consensus (DBMC).",
+    )
+    parser.add_argument("--version", action="version", version=f"dbmc {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for mod in COMMANDS:
+        mod.add_parser(sub).set_defaults(func=mod.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except DbmcError as exc:
+        print(f"dbmc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dbmc {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Scenario options shared by ``dbmc simulate`` and ``dbmc launch``: a
+scenario file (or graph file) plus flags, every flag an override of one key
+of the scenario schema (``dbmc.scenario``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from dbmc import scenario
+from dbmc.errors import DbmcError
+from dbmc.graphs import PARSERS
+
+#: flag -> scenario key; the flag's value is parsed like a TOML value.
+FLAG_KEYS = {
+    "protocol": "protocol.kind",
+    "eta": "protocol.eta",
+    "Ts": "protocol.Ts",
+    "delta": "protocol.delta",
+    "tbg": "protocol.tbg",
+    "Tbar": "protocol.Tbar",
+    "h": "protocol.h",
+    "gamma": "protocol.gamma",
+    "initial": "initial.kind",
+    "perturbation": "perturbation.kind",
+    "duration": "run.duration",
+    "dt": "run.dt",
+    "seed": "seed",
+    "graph_seed": "graph.seed",
+    "delay": "links.delay",
+    "jitter": "links.jitter",
+    "loss": "links.loss",
+    "clock": "run.clock",
+    "run_id": "run.run_id",
+    "procs": "run.procs",
+}
+
+
+def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "target",
+        nargs="?",
+        default=None,
+        help="scenario file (.toml) or graph file (.graphml, .json node-link, .txt/.csv edge list); "
+        "default: the built-in scenario (the paper's 500-node PPT experiment)",
+    )
+    g = p.add_argument_group("scenario overrides (each sets one scenario key)")
+    g.add_argument("--protocol", choices=scenario.PROTOCOLS, help="protocol.kind")
+    g.add_argument("--eta", type=float, help="nominal gain η (protocol.eta)")
+    g.add_argument("--Ts", type=float, help="PPT epoch length T_s (protocol.Ts)")
+    g.add_argument("--delta", type=float, help="PPT δ (protocol.delta)")
+    g.add_argument("--tbg", help="PPT TBG: poly6 (default), poly5, cycloid, or 'expr:<in s>'")
+    g.add_argument("--Tbar", type=float, help="PT settling time T̄ (protocol.Tbar)")
+    g.add_argument("--h", type=int, help="PT exponent h > 1 (protocol.h)")
+    g.add_argument("--gamma", type=float, help="PT γ (protocol.gamma)")
+    g.add_argument(
+        "--absolute", action="store_true", default=None, help="use |x_j| in the minimum (protocol.absolute)"
+    )
+    g.add_argument("--sources", help="comma-separated source node ids (sources)")
+    g.add_argument("--initial", choices=scenario.INITIAL_KINDS, help="initial.kind")
+    g.add_argument("--perturbation", choices=("none", "sinusoid", "piecewise"), help="perturbation.kind")
+    g.add_argument(
+        "--perturb-range",
+        metavar="LOW,HIGH",
+        help="weights stay in [LOW·w, HIGH·w] (perturbation.low/high), e.g. 0.9,1.1",
+    )
+    g.add_argument("--duration", type=float, help="sim seconds (run.duration)")
+    g.add_argument("--dt", type=float, help="step Δ in sim seconds (run.dt)")
+    g.add_argument("--seed", type=int, help="seed of initial states, links, perturbation (seed)")
+    g.add_argument("--graph-seed", type=int, help="seed of the random graph (graph.seed)")
+    g.add_argument("--delay", type=int, help="link delay in rounds (links.delay)")
+    g.add_argument("--jitter", type=int, help="extra delay U{0..J} rounds (links.jitter)")
+    g.add_argument("--loss", type=float, help="loss probability per message (links.loss)")
+    g.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set any scenario key, e.g. --set graph.n=200 (repeatable)",
+    )
+
+
+def scenario_data(args: argparse.Namespace) -> tuple[dict[str, Any], Path | None]:
+    """The scenario as plain data after all overrides, and its base folder."""
+    data: dict[str, Any] = {}
+    base: Path | None = None
+    target = args.target
+    if target:
+        path = Path(target)
+        if not path.exists():
+            raise DbmcError(f"{target}: no such file; give a scenario (.toml) or a graph file")
+        if path.suffix.lower() == ".toml":
+            data = scenario.parse_toml(path.read_text(), str(path))
+            base = path.parent
+        elif path.suffix.lower() in PARSERS:
+            data = {"name": path.stem, "graph": {"kind": "file", "path": str(path.resolve())}}
+        else:
+            raise DbmcError(
+                f"{target}: unknown file type {path.suffix!r}; give a .toml scenario or a graph "
+                f"file ({', '.join(sorted(PARSERS))})"
+            )
+    for flag, key in FLAG_KEYS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            _set(data, key, value)
+    if getattr(args, "absolute", None):
+        _set(data, "protocol.absolute", True)
+    if getattr(args, "sources", None):
+        _set(data, "sources", [s.strip() for s in args.sources.split(",") if s.strip()])
+    if getattr(args, "perturb_range", None):
+        try:
+            low, high = (float(v) for v in args.perturb_range.split(","))
+        except ValueError:
+            raise DbmcError(
+                f"--perturb-range {args.perturb_range!r} must be LOW,HIGH, e.g. 0.9,1.1"
+            ) from None
+        _set(data, "perturbation.low", low)
+        _set(data, "perturbation.high", high)
+    for assignment in getattr(args, "set", []) or []:
+        scenario.override(data, assignment)
+    return data, base
+
+
+def _set(data: dict[str, Any], key: str, value: Any) -> None:
+    node = data
+    *path, last = key.split(".")
+    for k in path:
+        node = node.setdefault(k, {})
+    node[last] = value
+
+
+def load(args: argparse.Namespace) -> scenario.Prepared:
+    """Scenario from the command line, validated and prepared."""
+    data, base = scenario_data(args)
+    sc = scenario.from_dict(data)
+    text = None
+    if sc.graph.kind == "file":
+        path = Path(sc.graph.path)
+        if not path.is_absolute() and base is not None:
+            path = base / path
+        if not path.exists():
+            raise DbmcError(f"graph.path {sc.graph.path!r}: no such file ({path})")
+        text = path.read_text()
+        g = scenario.build_graph(sc.graph, text, str(path))
+    else:
+        g = scenario.build_graph(sc.graph)
+    return scenario.prepare(sc, g)

@@ -1,0 +1,51 @@
+"""``dbmc simulate``: the reference simulator on a scenario."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from dbmc.simulate import reference
+from dbmc_cli import report, scenario_args
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "simulate",
+        help="run the reference simulator (all nodes in one process, lockstep)",
+        description="Run the vectorised reference simulator on a scenario or graph file, print "
+        "the summary and theorem checks, optionally write arrays (--out) and a plot (--plot).",
+    )
+    scenario_args.add_scenario_arguments(p)
+    o = p.add_argument_group("outputs")
+    o.add_argument("--out", type=Path, metavar="RUN.npz", help="write the arrays (see README)")
+    o.add_argument("--plot", type=Path, metavar="PNG", help="plot the error curves with the bound")
+    o.add_argument("--json", action="store_true", help="print the summary as JSON instead")
+    o.add_argument("--band", type=float, help="settle band for max |e| (default: the theorem's)")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    p = scenario_args.load(args)
+    with tqdm(
+        total=p.rounds, unit="round", desc="simulate", disable=args.no_progress or None, leave=False
+    ) as bar:
+        res = reference(p, progress=lambda k: bar.update(k - bar.n))
+    s = report.summary(p, res, args.band)
+    if args.out:
+        report.write_npz(args.out, p, res, s)
+    if args.plot:
+        report.plot(args.plot, p, res, s)
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        report.print_summary(s)
+        for what, path in (("arrays", args.out), ("plot", args.plot)):
+            if path:
+                print(f"  {what}: {path}")
+    return 1 if s["checks_failed"] else 0
