@@ -98,13 +98,15 @@ def theorem_checks(res: Result) -> list[Check]:
         out.append(_pt_check(res, first, t_end))
     if isinstance(g, Nominal):
         lo, hi = first.truth.gain_window
+        inside = lo < g.eta < hi
+        # A sufficient condition, not a property of the run: reported, never failed.
         out.append(
             Check(
                 "eta in expISS window (1, 1/zeta)",
-                bool(lo < g.eta < hi),
+                None,
                 g.eta,
                 hi,
-                "sufficient condition of the expISS theorem",
+                ("inside" if inside else "outside") + " the window (sufficient, not necessary)",
             )
         )
     for n, seg in enumerate(res.segments):

@@ -149,6 +149,104 @@ def _ideal_links(topo: Topology) -> Links:
     return Links(z, z, np.zeros(topo.n_slots), np.zeros(topo.n_slots, dtype=np.uint64), 0)
 
 
+class Trajectory:
+    """Accumulates a run round by round into a ``Result``: per-round error
+    extremes against the truth of the current source set, states every
+    ``stride`` rounds (chosen from a memory budget), and the segments.
+
+    Used by the reference simulator and by anything that collects what a
+    swarm published, so both are checked by the same code. Rounds must be
+    added in order 0, 1, ..., ``rounds``.
+    """
+
+    def __init__(
+        self,
+        topo: Topology,
+        gain: Gain,
+        dt: float,
+        sources: Sequence[str],
+        rounds: int,
+        events: Sequence[Event] = (),
+        budget_bytes: float = 256e6,
+        bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        self.topo, self.gain, self.dt, self.rounds = topo, gain, dt, rounds
+        stride = max(1, math.ceil((rounds + 1) * topo.n * 8 / budget_bytes))
+        self.rec_rounds = np.unique(np.r_[np.arange(0, rounds + 1, stride), rounds])
+        self.rec_x = np.empty((len(self.rec_rounds), topo.n))
+        self.max_e = np.empty(rounds + 1)
+        self.min_e = np.empty(rounds + 1)
+        self.by_round: dict[int, list[Event]] = {}
+        for ev in events:
+            self.by_round.setdefault(ev.round, []).append(ev)
+        self._truths: dict[tuple[str, ...], Truth] = {}
+        self.sources = tuple(sources)
+        self.perturbed = False
+        self.truth = self.truth_for(self.sources)
+        self.segments: list[Segment] = []
+        self._seg_start = 0
+        self._bounds = bounds
+        self._e = np.empty(topo.n)
+        self._r = 0
+        self.next_round = 0
+        self.x0: np.ndarray | None = None
+
+    def truth_for(self, sources: tuple[str, ...]) -> Truth:
+        if sources not in self._truths:
+            self._truths[sources] = truth_mod.compute(self.topo, sources)
+        return self._truths[sources]
+
+    def events_at(self, k: int) -> list[Event]:
+        return self.by_round.get(k, [])
+
+    def add(self, k: int, x: np.ndarray) -> None:
+        """Round k's states (after the events of round k took effect)."""
+        assert k == self.next_round, f"round {k} added out of order (expected {self.next_round})"
+        new_sources, new_pert = self.sources, self.perturbed
+        for ev in self.events_at(k):
+            if ev.sources is not None:
+                new_sources = tuple(ev.sources)
+            if ev.perturbation is not None:
+                new_pert = ev.perturbation
+        if (new_sources, new_pert) != (self.sources, self.perturbed):
+            if k > self._seg_start:
+                self.segments.append(
+                    Segment(self._seg_start, k - 1, self.sources, self.truth, self.perturbed)
+                )
+                self._seg_start = k
+            self.sources, self.perturbed = new_sources, new_pert
+            self.truth = self.truth_for(new_sources)
+        if k == 0:
+            self.x0 = np.array(x, dtype=np.float64)
+        np.subtract(x, self.truth.x_star, out=self._e)
+        self.max_e[k], self.min_e[k] = self._e.max(), self._e.min()
+        if self._r < len(self.rec_rounds) and self.rec_rounds[self._r] == k:
+            self.rec_x[self._r] = x
+            self._r += 1
+        self.next_round = k + 1
+
+    def result(self) -> Result:
+        """The run so far (all rounds added) as a Result."""
+        assert self.x0 is not None and self.next_round == self.rounds + 1, "not every round was added"
+        segments = [
+            *self.segments,
+            Segment(self._seg_start, self.rounds, self.sources, self.truth, self.perturbed),
+        ]
+        perturbed = any(s.perturbed for s in segments)
+        return Result(
+            self.topo,
+            self.gain,
+            self.dt,
+            self.x0,
+            self.max_e,
+            self.min_e,
+            self.rec_rounds,
+            self.rec_x,
+            tuple(segments),
+            self._bounds if perturbed else None,
+        )
+
+
 def run(
     sim: Simulation,
     rounds: int,
@@ -158,68 +256,22 @@ def run(
 ) -> Result:
     """Run ``rounds`` steps from the simulation's current state, applying
     ``events``; ``progress(k)`` is called every few hundred rounds."""
-    topo = sim.topo
-    stride = max(1, math.ceil((rounds + 1) * topo.n * 8 / budget_bytes))
-    rec_rounds = np.unique(np.r_[np.arange(0, rounds + 1, stride), rounds])
-    rec_x = np.empty((len(rec_rounds), topo.n))
-    max_e = np.empty(rounds + 1)
-    min_e = np.empty(rounds + 1)
-    by_round: dict[int, list[Event]] = {}
-    for ev in events:
-        by_round.setdefault(ev.round, []).append(ev)
-    truths: dict[tuple[str, ...], Truth] = {}
-
-    def truth_for(srcs: tuple[str, ...]) -> Truth:
-        if srcs not in truths:
-            truths[srcs] = truth_mod.compute(topo, srcs)
-        return truths[srcs]
-
-    segments: list[Segment] = []
-    seg_start = 0
-    current = truth_for(sim.sources)
-    x0 = sim.x.copy()
-    e = np.empty(topo.n)
-    r_i = 0
+    traj = Trajectory(
+        sim.topo, sim.gain, sim.dt, sim.sources, rounds, events, budget_bytes, sim.perturbation.bounds
+    )
     every = max(1, min(500, rounds // 200))
     for k in range(rounds + 1):
-        changed = False
-        for ev in by_round.get(k, ()):
-            if ev.sources is not None and tuple(ev.sources) != sim.sources:
-                changed = True
-            if ev.perturbation is not None and ev.perturbation != sim.perturbed:
-                changed = True
-        if changed and k > seg_start:
-            segments.append(Segment(seg_start, k - 1, sim.sources, current, sim.perturbed))
-            seg_start = k
-        for ev in by_round.get(k, ()):
+        for ev in traj.events_at(k):
             if ev.sources is not None:
                 sim.set_sources(ev.sources)
-                current = truth_for(sim.sources)
             if ev.perturbation is not None:
                 sim.perturbed = ev.perturbation
-        np.subtract(sim.x, current.x_star, out=e)
-        max_e[k], min_e[k] = e.max(), e.min()
-        if r_i < len(rec_rounds) and rec_rounds[r_i] == k:
-            rec_x[r_i] = sim.x
-            r_i += 1
+        traj.add(k, sim.x)
         if k < rounds:
             sim.step()
         if progress is not None and (k % every == 0 or k == rounds):
             progress(k)
-    segments.append(Segment(seg_start, rounds, sim.sources, current, sim.perturbed))
-    perturbed = any(s.perturbed for s in segments)
-    return Result(
-        topo,
-        sim.gain,
-        sim.dt,
-        x0,
-        max_e,
-        min_e,
-        rec_rounds,
-        rec_x,
-        tuple(segments),
-        sim.perturbation.bounds if perturbed else None,
-    )
+    return traj.result()
 
 
 def reference(p: Any, progress: Callable[[int], None] | None = None) -> Result:
