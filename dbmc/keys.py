@@ -9,7 +9,8 @@
     dbmc/<run>/event/<kind>        timeline events (JSON)
     dbmc/<run>/alive/<node>        liveliness token of each agent
     dbmc/<run>/host/<host>/...     agent-host reports (stats, JSON)
-    dbmc/<run>/truth               ground truth for the current source set (JSON)
+    dbmc/<run>/truth               ground truth of a source set (JSON, with the round it applies from)
+    dbmc/<run>/recorder/alive      liveliness token of the run's recorder
 
 Distinct run ids share no key, so swarms on one router never see each other.
 """
@@ -70,3 +71,7 @@ def hosts(run: str, what: str) -> str:
 
 def truth(run: str) -> str:
     return f"{ROOT}/{run}/truth"
+
+
+def recorder_alive(run: str) -> str:
+    return f"{ROOT}/{run}/recorder/alive"

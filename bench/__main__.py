@@ -1,0 +1,30 @@
+"""``python -m bench [NAME ...]``: run the benchmarks (all by default).
+
+Each module in this package with a ``main()`` is one benchmark; they print
+their figures as ratios against a baseline measured in the same run.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str]) -> int:
+    here = Path(__file__).parent
+    names = sorted(m.name for m in pkgutil.iter_modules([str(here)]) if not m.name.startswith("_"))
+    chosen = argv or names
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        print(f"bench: unknown benchmark(s) {unknown}; available: {names}", file=sys.stderr)
+        return 2
+    for name in chosen:
+        print(f"== bench {name} ==", flush=True)
+        importlib.import_module(f"bench.{name}").main()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
