@@ -136,6 +136,7 @@ class DelayLine:
         self.links = links
         self.column = np.ascontiguousarray(column, dtype=np.intp)
         self.view = np.full(len(column), np.inf)
+        # Round of the held message, needed only when jitter can reorder arrivals.
         self.view_round = np.full(len(column), -1, dtype=np.int64)
         self._uniform_delay = (
             int(links.delay[0])
@@ -146,14 +147,23 @@ class DelayLine:
             else None
         )
 
+    def uniform_row(self, k: int, history: np.ndarray) -> np.ndarray | None:
+        """With one delay d on every slot and no loss or jitter, what each
+        receiver holds at step k is ``row[column]`` for the returned row of
+        ``history`` (None otherwise, or before round d has arrived)."""
+        d = self._uniform_delay
+        if d is None or k < d:
+            return None
+        return history[(k - d) % history.shape[0]]
+
     def advance(self, k: int, history: np.ndarray) -> np.ndarray:
         """The per-slot received states at step k (a view, reused)."""
         depth = history.shape[0]
         d = self._uniform_delay
         if d is not None:
             if k >= d:
-                np.take(history[(k - d) % depth], self.column, out=self.view)
-                self.view_round.fill(k - d)
+                # mode="clip" skips numpy's bounds-error path: columns are valid by construction.
+                np.take(history[(k - d) % depth], self.column, out=self.view, mode="clip")
             return self.view
         if not self.links.jitter.any():
             r = k - self.links.delay
@@ -161,7 +171,6 @@ class DelayLine:
             ok &= ~self.links.lost_at(np.maximum(r, 0))
             flat = (r[ok] % depth) * history.shape[1] + self.column[ok]
             self.view[ok] = history.reshape(-1)[flat]
-            self.view_round[ok] = r[ok]
             return self.view
         lo = max(0, k - self.links.d_max)
         for r in range(lo, k - self.links.d_min + 1):

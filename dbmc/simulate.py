@@ -93,8 +93,19 @@ class Result:
         return np.maximum(self.v_plus, self.v_minus)
 
 
+#: Graphs at least this large are stepped in a locality order (see below).
+REORDER_MIN_NODES = 20_000
+
+
 class Simulation:
-    """All nodes stepped together; ``step()`` advances one round."""
+    """All nodes stepped together; ``step()`` advances one round; ``x`` is the
+    state in the topology's node order.
+
+    Large graphs are stepped internally in a locality order
+    (``Topology.locality_order``): the same minima over the same values, so
+    the trajectory is bit for bit the one of the given order, but gathering
+    neighbour states is cache-friendly.
+    """
 
     def __init__(
         self,
@@ -106,41 +117,73 @@ class Simulation:
         links: Links | None = None,
         perturbation: PerturbationSpec | None = None,
         absolute: bool = False,
+        reorder: bool | None = None,
     ) -> None:
         self.topo, self.gain, self.dt, self.absolute = topo, gain, dt, absolute
         self.k = 0
-        self.x = np.array(x0, dtype=np.float64)
-        self.kernel = Kernel(topo.indptr)
-        self.links = links
+        if reorder is None:
+            reorder = topo.n >= REORDER_MIN_NODES
+        x0 = np.array(x0, dtype=np.float64)
+        slot_map = None
+        if reorder:
+            order = topo.locality_order()
+            inner, slot_map = topo.permuted(order)
+            self._to_user = np.empty_like(order)
+            self._to_user[order] = np.arange(len(order))
+            self._x = x0[order]
+            links = None if links is None else links.subset(slot_map)
+        else:
+            inner, self._to_user, self._x = topo, None, x0
+        self._inner = inner
+        self._x_user = np.empty(topo.n)
+        self.kernel = Kernel(inner.indptr)
         ideal = links is None or links.ideal
         if ideal:
-            self._history = self.x.reshape(1, -1)  # a view: round k is x itself
-            self.delay_line = DelayLine(_ideal_links(topo), topo.src)
+            self._history = self._x.reshape(1, -1)  # a view: round k is x itself
+            self.delay_line = DelayLine(_ideal_links(inner), inner.src)
         else:
-            self._history = np.empty((links.d_max + 1, topo.n))
-            self.delay_line = DelayLine(links, topo.src)
+            self._history = np.empty((links.d_max + 1, inner.n))
+            self.delay_line = DelayLine(links, inner.src)
         spec = perturbation or PerturbationSpec()
-        self.perturbation = Perturbation(spec, topo.weight, topo.link_keys if spec.active else topo.weight)
+        self.perturbation = Perturbation(spec, inner.weight, inner.link_keys if spec.active else inner.weight)
+        lo, hi = self.perturbation.bounds
+        if slot_map is not None:
+            lo, hi = np.empty_like(lo), np.empty_like(hi)
+            lo[slot_map], hi[slot_map] = self.perturbation.bounds
+        #: Per-slot (w_min, w_max) in the topology's slot order.
+        self.weight_bounds = (lo, hi)
         self.perturbed = False
         self.set_sources(sources)
 
+    @property
+    def x(self) -> np.ndarray:
+        """The states in the topology's node order (a buffer when reordered)."""
+        if self._to_user is None:
+            return self._x
+        return np.take(self._x, self._to_user, out=self._x_user)
+
     def set_sources(self, sources: Sequence[str]) -> None:
         self.sources = tuple(sources)
-        self.source_index = np.flatnonzero(self.topo.mask(self.sources))
-        self.x[self.source_index] = 0.0
+        self.source_index = np.flatnonzero(self._inner.mask(self.sources))
+        self._x[self.source_index] = 0.0
 
     def weights(self, t: float) -> np.ndarray:
-        return self.perturbation.weights(t) if self.perturbed else self.topo.weight
+        """Per-slot weights at time t, in the internal slot order."""
+        return self.perturbation.weights(t) if self.perturbed else self._inner.weight
 
     def step(self) -> None:
         k, dt = self.k, self.dt
         t = k * dt
-        if self._history.base is not self.x:
-            self._history[k % len(self._history)] = self.x
-        received = self.delay_line.advance(k, self._history)
-        self.kernel.step(
-            self.x, received, self.weights(t), self.gain.phi(t, dt), self.source_index, self.absolute
-        )
+        if self._history.base is not self._x:
+            self._history[k % len(self._history)] = self._x
+        w = self.weights(t)
+        row = self.delay_line.uniform_row(k, self._history)
+        if row is not None:
+            self.kernel.relax(w, states=row, column=self.delay_line.column, absolute=self.absolute)
+        else:
+            received = self.delay_line.advance(k, self._history)
+            self.kernel.relax(w, received=received, absolute=self.absolute)
+        self.kernel.update(self._x, self.gain.phi(t, dt), self.source_index)
         self.k = k + 1
 
 
@@ -257,7 +300,7 @@ def run(
     """Run ``rounds`` steps from the simulation's current state, applying
     ``events``; ``progress(k)`` is called every few hundred rounds."""
     traj = Trajectory(
-        sim.topo, sim.gain, sim.dt, sim.sources, rounds, events, budget_bytes, sim.perturbation.bounds
+        sim.topo, sim.gain, sim.dt, sim.sources, rounds, events, budget_bytes, sim.weight_bounds
     )
     every = max(1, min(500, rounds // 200))
     for k in range(rounds + 1):

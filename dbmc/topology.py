@@ -14,6 +14,8 @@ from functools import cached_property
 
 import networkx as nx
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from dbmc import counter_rng
 
@@ -52,6 +54,32 @@ class Topology:
         """Stable per-slot keys for counter-based draws (loss, jitter, perturbation)."""
         h = self.node_hashes
         return counter_rng.link_keys(h[self.src], h[self.dst])
+
+    def locality_order(self) -> np.ndarray:
+        """A node order with neighbours close together (reverse Cuthill-McKee),
+        so gathering neighbour states walks memory nearly in sequence."""
+        a = csr_matrix((np.ones(self.n_slots, dtype=np.int8), (self.dst, self.src)), shape=(self.n, self.n))
+        return reverse_cuthill_mckee(a, symmetric_mode=True).astype(np.int64)
+
+    def permuted(self, order: np.ndarray) -> tuple[Topology, np.ndarray]:
+        """The same graph with node ``order[i]`` as node i; also returns
+        ``slot_map``: slot s of the result is slot ``slot_map[s]`` of self.
+        Link keys follow the links, so counter-based draws are unchanged."""
+        inv = np.empty_like(order)
+        inv[order] = np.arange(len(order))
+        src, dst = inv[self.src], inv[self.dst]
+        slot_map = np.lexsort((src, dst))
+        indptr = np.zeros(self.n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(dst, minlength=self.n), out=indptr[1:])
+        topo = Topology(
+            tuple(self.ids[i] for i in order.tolist()),
+            indptr,
+            src[slot_map],
+            dst[slot_map],
+            self.weight[slot_map],
+            None if self.pos is None else self.pos[order],
+        )
+        return topo, slot_map
 
     def neighbours(self, i: int) -> np.ndarray:
         return self.src[self.indptr[i] : self.indptr[i + 1]]
