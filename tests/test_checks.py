@@ -47,7 +47,7 @@ def test_ppt_bound_violation_fails_and_holding_passes() -> None:
     bound = checks.ppt_bound(4, delta, 1.0)
     good = [[0, 1, 1, 1]] + [[0, 0, 0, 0.5 * bound]] * 5
     assert by_name(result_of(good, gain))["PPT bound after (D-1)Ts"].passed is True
-    bad = good[:4] + [[0, 0, 0, 2 * bound]] + good[5:]
+    bad = [*good[:4], [0, 0, 0, 2 * bound], *good[5:]]
     c = by_name(result_of(bad, gain))["PPT bound after (D-1)Ts"]
     assert c.passed is False and c.measured == pytest.approx(2 * bound)
     short = good[:3]

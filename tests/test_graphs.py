@@ -29,7 +29,7 @@ def test_random_geometric_graph_is_connected_seeded_and_weighted_by_distance() -
 
 
 def test_random_geometric_graph_gives_up_with_a_clear_error() -> None:
-    with pytest.raises(DbmcError, match="no connected random geometric graph.*raise the radius"):
+    with pytest.raises(DbmcError, match=r"no connected random geometric graph.*raise the radius"):
         graphs.random_geometric(200, 10.0, 10.0, 0.05, seed=0, max_tries=3)
 
 
@@ -97,11 +97,11 @@ def test_exact_duplicate_edge_is_accepted_once() -> None:
 
 
 def test_unknown_format_and_broken_files() -> None:
-    with pytest.raises(DbmcError, match="unknown graph format '.xyz'"):
+    with pytest.raises(DbmcError, match=r"unknown graph format '\.xyz'"):
         graphs.parse("", ".xyz", "g.xyz")
     with pytest.raises(DbmcError, match="not a readable GraphML"):
         graphs.parse("<graphml", ".graphml", "g.graphml")
-    with pytest.raises(DbmcError, match="not valid JSON"):
+    with pytest.raises(DbmcError, match=r"not valid JSON"):
         graphs.parse("{", ".json", "g.json")
     with pytest.raises(DbmcError, match="no 'weight'"):
         graphs.parse('{"nodes": [{"id": 1}, {"id": 2}], "links": [{"source": 1, "target": 2}]}', ".json", "g")

@@ -132,5 +132,5 @@ def test_bad_perturbations(kwargs: dict) -> None:  # type: ignore[type-arg]
 def test_counter_rng_is_uniform_and_keyed() -> None:
     keys = TOPO.link_keys
     u = np.concatenate([counter_rng.uniform(1, keys, r, 1) for r in range(200)])
-    assert 0.0 <= u.min() and u.max() < 1.0 and abs(u.mean() - 0.5) < 0.01
+    assert u.min() >= 0.0 and u.max() < 1.0 and abs(u.mean() - 0.5) < 0.01
     assert not np.array_equal(counter_rng.uniform(1, keys, 0, 1), counter_rng.uniform(1, keys, 0, 2))
