@@ -67,7 +67,7 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--duration", type=float, help="sim seconds (run.duration)")
     g.add_argument("--dt", type=float, help="step Δ in sim seconds (run.dt)")
-    g.add_argument("--seed", type=int, help="seed of initial states, links, perturbation (seed)")
+    g.add_argument("--seed", type=int, help="seed of initial states and link draws (seed)")
     g.add_argument("--graph-seed", type=int, help="seed of the random graph (graph.seed)")
     g.add_argument("--delay", type=int, help="link delay in rounds (links.delay)")
     g.add_argument("--jitter", type=int, help="extra delay U{0..J} rounds (links.jitter)")
