@@ -41,34 +41,38 @@ def median_time(fn, repeat: int) -> float:  # type: ignore[no-untyped-def]
     return statistics.median(times)
 
 
+def measure(name: str, kw: dict) -> None:  # type: ignore[type-arg]
+    g = graphs.random_geometric(**kw)
+    topo = compile_graph(g)
+    tr = truth.compute(topo, ("1",))
+    x0 = tr.x_star + np.random.default_rng(0).uniform(0.0, 10.0, topo.n)
+    sim = Simulation(topo, gains.PPT(4.0, 1e-4), ("1",), x0, 0.01)
+    values = topo.weight + 1.0
+    starts = topo.indptr[:-1].astype(np.intp)
+    out = np.empty(topo.n)
+    reps = 400 if topo.n < 10_000 else 20
+    floors, steps = [], []
+    for _ in range(5):  # interleaved, so both see the same machine load
+        floors.append(median_time(lambda: np.minimum.reduceat(values, starts, out=out), reps))
+        steps.append(median_time(sim.step, reps))
+    floor, step = statistics.median(floors), statistics.median(steps)
+    t_truth = median_time(lambda: truth.compute(topo, ("1",)), 3)
+    t_nx = median_time(lambda: nx.multi_source_dijkstra_path_length(g, {"1"}), 3)
+    print(
+        f"{name:<20} {topo.n:>8} {topo.n_slots:>9} {floor * 1e3:>9.3f} {step * 1e3:>9.3f} "
+        f"{step / floor:>6.2f} {t_truth * 1e3:>9.1f} {t_nx * 1e3:>15.1f} {t_truth / t_nx:>6.2f} "
+        f"{peak_mb():>8.0f}",
+        flush=True,
+    )
+
+
 def main() -> None:
     print(
         f"{'graph':<20} {'n':>8} {'slots':>9} {'floor ms':>9} {'step ms':>9} {'ratio':>6} "
         f"{'truth ms':>9} {'nx dijkstra ms':>15} {'ratio':>6} {'peak MB':>8}"
     )
     for name, kw in GRAPHS.items():
-        g = graphs.random_geometric(**kw)  # type: ignore[arg-type]
-        topo = compile_graph(g)
-        tr = truth.compute(topo, ("1",))
-        x0 = tr.x_star + np.random.default_rng(0).uniform(0.0, 10.0, topo.n)
-        sim = Simulation(topo, gains.PPT(4.0, 1e-4), ("1",), x0, 0.01)
-        values = topo.weight + 1.0
-        starts = topo.indptr[:-1].astype(np.intp)
-        out = np.empty(topo.n)
-        reps = 400 if topo.n < 10_000 else 20
-        floors, steps = [], []
-        for _ in range(5):  # interleaved, so both see the same machine load
-            floors.append(median_time(lambda: np.minimum.reduceat(values, starts, out=out), reps))
-            steps.append(median_time(sim.step, reps))
-        floor, step = statistics.median(floors), statistics.median(steps)
-        t_truth = median_time(lambda: truth.compute(topo, ("1",)), 3)
-        t_nx = median_time(lambda: nx.multi_source_dijkstra_path_length(g, {"1"}), 3)
-        print(
-            f"{name:<20} {topo.n:>8} {topo.n_slots:>9} {floor * 1e3:>9.3f} {step * 1e3:>9.3f} "
-            f"{step / floor:>6.2f} {t_truth * 1e3:>9.1f} {t_nx * 1e3:>15.1f} {t_truth / t_nx:>6.2f} "
-            f"{peak_mb():>8.0f}",
-            flush=True,
-        )
+        measure(name, kw)
     print(
         "ratio = reference step / floor (target <= 2 on the large graph); "
         "truth ratio = full truth / networkx Dijkstra distances alone; peak MB = process max RSS"

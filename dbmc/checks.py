@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from dbmc.gains import PPT, PT, Gain, Nominal
+from dbmc.gains import PPT, PT, Nominal
 from dbmc.simulate import Result, Segment
 from dbmc.truth import distances
 
@@ -49,10 +49,15 @@ def ppt_bound(diameter: int, delta: float, e_max0: float) -> float:
     return (diameter - 1) * delta / (1.0 + delta) * max(0.0, e_max0)
 
 
-def default_band(gain: Gain, seg: Segment, max_e0: float, scale: float) -> float:
-    """The band a settle time is measured into: the theorem's where it has one."""
+def default_band(res: Result, seg: Segment) -> float:
+    """The band a settle time is measured into: the theorem's where it has one,
+    the weight envelope on a perturbed segment, else 1e-3·scale."""
+    scale = max(1.0, float(np.max(np.abs(res.x0))))
+    gain = res.gain
+    if seg.perturbed and res.bounds is not None:
+        return float(np.max(envelope(res, seg))) + 1e-3 * scale
     if isinstance(gain, PPT):
-        return max(ppt_bound(seg.truth.diameter, gain.delta, max_e0), PT_ATOL)
+        return max(ppt_bound(seg.truth.diameter, gain.delta, float(res.max_e[seg.start])), PT_ATOL)
     if isinstance(gain, PT):
         return PT_ATOL
     return 1e-3 * scale
@@ -166,15 +171,14 @@ def envelope(res: Result, seg: Segment) -> np.ndarray:
 
 def _envelope_check(res: Result, seg: Segment, n: int, scale: float) -> Check:
     name = f"perturbed: steady |e| within weight envelope (segment {n})"
-    env = float(np.max(envelope(res, seg)))
+    bound = default_band(res, seg)
     tail = slice(seg.start + int(0.9 * (seg.end - seg.start)), seg.end + 1)
     worst = float(np.max(res.max_abs[tail]))
-    slack = 1e-3 * scale
     return Check(
         name,
-        worst <= env + slack,
+        worst <= bound,
         worst,
-        env + slack,
+        bound,
         "max |e| over the last 10% of the segment; bound = max_i envelope_i + 1e-3·scale",
     )
 

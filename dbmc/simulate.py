@@ -90,7 +90,7 @@ class Result:
 
     @property
     def max_abs(self) -> np.ndarray:
-        return np.maximum(self.v_plus, self.v_minus)
+        return np.maximum(self.v_plus, self.v_minus) + 0.0  # + 0.0 turns -0.0 into 0.0
 
 
 #: Graphs at least this large are stepped in a locality order (see below).

@@ -37,14 +37,9 @@ def atomic_path(path: Path, suffix: str) -> Iterator[Path]:
 def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, Any]:
     """The numbers the summary table and ``--json`` show."""
     first = res.segments[0]
-    scale = max(1.0, float(np.max(np.abs(res.x0))))
     segs = []
     for seg in res.segments:
-        b = (
-            band
-            if band is not None
-            else checks.default_band(res.gain, seg, float(res.max_e[seg.start]), scale)
-        )
+        b = band if band is not None else checks.default_band(res, seg)
         sl = slice(seg.start, seg.end + 1)
         settle = checks.settle_time(res.times[sl], res.max_abs[sl], b)
         segs.append(
@@ -83,18 +78,18 @@ def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, An
     }
 
 
-def _fmt(v: Any) -> str:
+def _fmt(v: Any, digits: int = 6) -> str:
     if v is None:
         return "-"
     if isinstance(v, float):
-        return f"{v:.6g}"
+        return f"{v:.{digits}g}"
     return str(v)
 
 
 def print_summary(s: dict[str, Any]) -> None:
     rows = [
         ("scenario", s["scenario"]),
-        ("protocol", ", ".join(f"{k}={_fmt(v)}" for k, v in s["protocol"].items())),
+        ("protocol", ", ".join(f"{k}={_fmt(v, 12)}" for k, v in s["protocol"].items())),
         ("n", s["n"]),
         ("|E|", s["edges"]),
         ("D(G)", s["diameter"]),
@@ -121,7 +116,9 @@ def print_summary(s: dict[str, Any]) -> None:
     for c in s["checks"]:
         mark = {True: "PASS", False: "FAIL", None: "n/a "}[c["passed"]]
         nums = (
-            f"measured {_fmt(c['measured'])}, bound {_fmt(c['bound'])}" if c["measured"] is not None else ""
+            f"measured {_fmt(c['measured'], 10)}, bound {_fmt(c['bound'], 10)}"
+            if c["measured"] is not None
+            else ""
         )
         print(f"    [{mark}] {c['name']}: {nums}{'; ' if nums and c['detail'] else ''}{c['detail']}")
 
