@@ -98,7 +98,7 @@ class RunSpec:
 
 @dataclass
 class Scenario:
-    name: str = "unnamed"
+    name: str = "default"
     description: str = ""
     seed: int = 0
     sources: list[str] = field(default_factory=lambda: ["1"])

@@ -8,11 +8,11 @@ from collections.abc import Callable, Sequence
 
 from dbmc import __version__
 from dbmc.errors import DbmcError
-from dbmc_cli import analyze, simulate
+from dbmc_cli import analyze, figures, simulate, sweep
 
 #: Subcommand modules: each has ``add_parser(subparsers)`` returning its parser
 #: and a ``run(args) -> int``.
-COMMANDS = [simulate, analyze]
+COMMANDS = [simulate, analyze, figures, sweep]
 
 
 def build_parser() -> argparse.ArgumentParser:

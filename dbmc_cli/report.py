@@ -42,6 +42,7 @@ def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, An
         b = band if band is not None else checks.default_band(res, seg)
         sl = slice(seg.start, seg.end + 1)
         settle = checks.settle_time(res.times[sl], res.max_abs[sl], b)
+        tail = slice(seg.start + int(0.9 * (seg.end - seg.start)), seg.end + 1)
         segs.append(
             {
                 "start": float(res.times[seg.start]),
@@ -52,6 +53,7 @@ def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, An
                 "settle_time": settle,
                 "recovery": None if settle is None else settle - float(res.times[seg.start]),
                 "final_max_abs_error": float(res.max_abs[seg.end]),
+                "steady_max_abs_error": float(np.max(res.max_abs[tail])),
             }
         )
     cks = checks.theorem_checks(res)
@@ -68,6 +70,7 @@ def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, An
         "rounds": res.rounds,
         "e_max0": float(res.max_e[0]),
         "settle_time": segs[0]["settle_time"],
+        "settle_bound": theory_settle_bound(res),
         "band": segs[0]["band"],
         "final_max_abs_error": float(res.max_abs[-1]),
         "u_inf": checks.u_inf(res),
@@ -76,6 +79,17 @@ def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, An
         "checks_passed": sum(c.passed is True for c in cks),
         "checks_failed": sum(c.passed is False for c in cks),
     }
+
+
+def theory_settle_bound(res: Result) -> float | None:
+    """The time by which the theorem puts the error in its band: (D(G)−1)·T_s
+    for PPT, T̄ for PT, none for the nominal protocol."""
+    g = res.gain
+    if isinstance(g, PPT):
+        return (res.segments[0].truth.diameter - 1) * g.Ts
+    if isinstance(g, PT):
+        return g.Tbar
+    return None
 
 
 def _fmt(v: Any, digits: int = 6) -> str:
@@ -98,6 +112,7 @@ def print_summary(s: dict[str, Any]) -> None:
         ("duration / dt / rounds", f"{_fmt(s['duration'])} / {_fmt(s['dt'])} / {s['rounds']}"),
         ("e_max(0)", s["e_max0"]),
         (f"settle time (band {_fmt(s['band'])})", s["settle_time"]),
+        ("theorem's settle bound", s["settle_bound"]),
         ("final max |e|", s["final_max_abs_error"]),
     ]
     if s["u_inf"]:
@@ -185,6 +200,17 @@ def plot(path: Path, p: Prepared, res: Result, s: dict[str, Any]) -> None:
     elif isinstance(g, PT):
         a2.axvline(g.Tbar, color="r", ls="--", label=f"T̄ = {g.Tbar:g}")
         a2.axhline(checks.PT_ATOL, color="r", lw=0.6, ls=":", label="1e-9")
+    else:
+        for i, seg in enumerate(s["segments"]):
+            a2.hlines(
+                seg["band"],
+                seg["start"],
+                seg["end"],
+                colors="g",
+                linestyles="--",
+                lw=0.8,
+                label="settle band" + (" (weight envelope)" if seg["perturbed"] else "") if i == 0 else None,
+            )
     for seg in s["segments"][1:]:
         a2.axvline(seg["start"], color="b", lw=0.8, ls="-.", label=f"sources -> {','.join(seg['sources'])}")
     if s["settle_time"] is not None:

@@ -8,6 +8,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+import networkx as nx
+
 from dbmc import scenario
 from dbmc.errors import DbmcError
 from dbmc.graphs import PARSERS
@@ -130,19 +132,20 @@ def _set(data: dict[str, Any], key: str, value: Any) -> None:
     node[last] = value
 
 
+def graph_of(sc: scenario.Scenario, base: Path | None) -> nx.Graph:
+    """The scenario's graph; a graph file is found relative to ``base``."""
+    if sc.graph.kind != "file":
+        return scenario.build_graph(sc.graph)
+    path = Path(sc.graph.path)
+    if not path.is_absolute() and base is not None:
+        path = base / path
+    if not path.exists():
+        raise DbmcError(f"graph.path {sc.graph.path!r}: no such file ({path})")
+    return scenario.build_graph(sc.graph, path.read_text(), str(path))
+
+
 def load(args: argparse.Namespace) -> scenario.Prepared:
     """Scenario from the command line, validated and prepared."""
     data, base = scenario_data(args)
     sc = scenario.from_dict(data)
-    text = None
-    if sc.graph.kind == "file":
-        path = Path(sc.graph.path)
-        if not path.is_absolute() and base is not None:
-            path = base / path
-        if not path.exists():
-            raise DbmcError(f"graph.path {sc.graph.path!r}: no such file ({path})")
-        text = path.read_text()
-        g = scenario.build_graph(sc.graph, text, str(path))
-    else:
-        g = scenario.build_graph(sc.graph)
-    return scenario.prepare(sc, g)
+    return scenario.prepare(sc, graph_of(sc, base))

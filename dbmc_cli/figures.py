@@ -1,0 +1,175 @@
+"""``dbmc figures``: every scenario of ``scenarios/`` run, one PNG per figure
+of the paper, and ``report.md`` / ``report.json`` with the numbers behind them."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from dbmc.errors import DbmcError
+from dbmc.scenario import Prepared
+from dbmc.simulate import Result, reference
+from dbmc_cli import report, scenario_args
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "figures",
+        help="run every scenario, write the paper's figures and a report",
+        description="Run every scenario file (default: the paper's experiments in scenarios/), write "
+        "one PNG per scenario, report.md and report.json. A failed scenario is reported, the rest go on.",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--runner",
+        choices=("simulate", "swarm"),
+        default="simulate",
+        help="reference simulator (default) or a real swarm through dbmc launch",
+    )
+    p.add_argument(
+        "--scenarios",
+        type=Path,
+        default=SCENARIOS,
+        metavar="DIR",
+        help=f"folder of scenario .toml files (default {SCENARIOS})",
+    )
+    p.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="run only this scenario (file stem; repeatable)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a key in every scenario, e.g. --set run.duration=20",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def runner_for(name: str) -> Callable[[Prepared], Result]:
+    if name == "simulate":
+        return reference
+    from orchestrator.api import run_swarm  # the swarm needs the orchestrator package
+
+    return lambda p: run_swarm(p, progress=False).result
+
+
+def scenario_files(folder: Path, only: list[str]) -> list[Path]:
+    if not folder.is_dir():
+        raise DbmcError(f"--scenarios {folder}: no such folder")
+    files = sorted(folder.glob("*.toml"))
+    if only:
+        known = {f.stem for f in files}
+        missing = [o for o in only if o not in known]
+        if missing:
+            raise DbmcError(
+                f"--only {', '.join(missing)}: no such scenario in {folder}; have {', '.join(sorted(known))}"
+            )
+        files = [f for f in files if f.stem in only]
+    if not files:
+        raise DbmcError(f"{folder} holds no scenario (.toml) files")
+    return files
+
+
+def run(args: argparse.Namespace) -> int:
+    files = scenario_files(args.scenarios, args.only)
+    run_one = runner_for(args.runner)
+    rows: list[dict[str, Any]] = []
+    with tqdm(files, unit="scenario", desc="figures", disable=args.no_progress or None) as bar:
+        for f in bar:
+            bar.set_postfix_str(f.stem)
+            rows.append(run_scenario(f, args, run_one))
+    write_reports(args.out, rows, args.runner)
+    failed = [r for r in rows if r["status"] != "ok"]
+    print(
+        f"{len(rows) - len(failed)} of {len(rows)} scenarios ran and passed their checks; "
+        f"figures and report in {args.out}"
+    )
+    for r in failed:
+        print(f"  {r['scenario']}: {r['status']}: {r.get('error', '')}")
+    return 1 if failed else 0
+
+
+def run_scenario(
+    path: Path, args: argparse.Namespace, run_one: Callable[[Prepared], Result]
+) -> dict[str, Any]:
+    ns = argparse.Namespace(target=str(path), set=args.set)
+    t0 = time.perf_counter()
+    try:
+        p = scenario_args.load(ns)
+        res = run_one(p)
+        s = report.summary(p, res)
+        report.plot(args.out / f"{path.stem}.png", p, res, s)
+    except DbmcError as exc:
+        return {"scenario": path.stem, "status": "error", "error": str(exc)}
+    s["figure"] = f"{path.stem}.png"
+    s["wall_seconds"] = time.perf_counter() - t0
+    s["status"] = "ok" if s["checks_failed"] == 0 else "checks failed"
+    s["scenario"] = path.stem
+    return s
+
+
+def _f(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+
+
+def write_reports(out: Path, rows: list[dict[str, Any]], runner: str) -> None:
+    with report.atomic_path(out / "report.json", ".json") as tmp:
+        tmp.write_text(json.dumps({"runner": runner, "scenarios": rows}, indent=2))
+    lines = [
+        f"# DBMC experiments ({runner})",
+        "",
+        "| scenario | status | n | \\|E\\| | D(G) | ζ | expISS window | settle time | theorem bound | band "
+        "| steady max\\|e\\| | ‖u‖∞ | recovery after source change | checks |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["status"] == "error":
+            lines.append(f"| {r['scenario']} | error: {r['error']} |" + " |" * 12)
+            continue
+        segs = r["segments"]
+        recovery = ", ".join(_f(s["recovery"]) for s in segs[1:]) or "-"
+        zeta = "-" if r["zeta"] is None else f"{r['zeta']:.12g}"
+        window = f"(1, {r['gain_window'][1]:.12g})"
+        checks_txt = "; ".join(
+            f"{c['name']}: {({True: 'pass', False: 'FAIL', None: 'n/a'})[c['passed']]}" for c in r["checks"]
+        )
+        cells = [
+            f"[{r['scenario']}]({r['figure']})",
+            r["status"],
+            r["n"],
+            r["edges"],
+            r["diameter"],
+            zeta,
+            window,
+            _f(r["settle_time"]),
+            _f(r["settle_bound"]),
+            _f(r["band"]),
+            _f(segs[0]["steady_max_abs_error"]),
+            _f(r["u_inf"]),
+            recovery,
+            checks_txt,
+        ]
+        lines.append("| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |")
+    lines += [
+        "",
+        "Figures: " + ", ".join(f"[{r['scenario']}]({r['figure']})" for r in rows if "figure" in r),
+        "",
+    ]
+    with report.atomic_path(out / "report.md", ".md") as tmp:
+        tmp.write_text("\n".join(lines))

@@ -1,0 +1,195 @@
+"""``dbmc sweep``: one scenario, one key varied, over many seeded graphs, in
+parallel; a table and a plot of the measured settle time and steady error
+against the varied value and against the theorem's bound."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from dbmc import scenario
+from dbmc.errors import DbmcError
+from dbmc.simulate import reference
+from dbmc_cli import report, scenario_args
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "sweep",
+        help="vary one scenario key over values and seeds; table and plot",
+        description="Run a scenario for every value of one key (e.g. protocol.delta, links.delay, "
+        "links.loss) and every seed (graph.seed and seed both advance), in parallel with the "
+        "reference simulator; print a table and plot settle time and steady error against the value.",
+    )
+    scenario_args.add_scenario_arguments(p)
+    p.add_argument("--vary", required=True, metavar="KEY=V1,V2,...", help="the key and its values")
+    p.add_argument("--seeds", type=int, default=1, help="seeded graphs per value (default 1)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes")
+    p.add_argument("--out", type=Path, metavar="DIR", help="write sweep.json and sweep.png here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def parse_vary(text: str) -> tuple[str, list[str]]:
+    if "=" not in text:
+        raise DbmcError(f"--vary {text!r} must look like KEY=V1,V2 (e.g. protocol.delta=1e-4,1e-3)")
+    key, values = text.split("=", 1)
+    vals = [v.strip() for v in values.split(",") if v.strip()]
+    if not vals:
+        raise DbmcError(f"--vary {text!r} gives no values")
+    return key.strip(), vals
+
+
+def one_run(data: dict[str, Any], key: str, value: str, seed: int) -> dict[str, Any]:
+    d = json.loads(json.dumps(data))
+    scenario.override(d, f"{key}={value}")
+    d["seed"] = int(d.get("seed", 0)) + seed
+    d.setdefault("graph", {})["seed"] = int(d["graph"].get("seed", 1)) + seed
+    sc = scenario.from_dict(d)
+    p = scenario.prepare(sc, scenario_args.graph_of(sc, None))
+    s = report.summary(p, reference(p))
+    return {
+        "value": value,
+        "seed": seed,
+        "diameter": s["diameter"],
+        "settle_time": s["settle_time"],
+        "settle_bound": s["settle_bound"],
+        "band": s["band"],
+        "steady_max_abs_error": s["segments"][0]["steady_max_abs_error"],
+        "u_inf": s["u_inf"],
+        "checks_failed": s["checks_failed"],
+        "failed_checks": [c["name"] for c in s["checks"] if c["passed"] is False],
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    key, values = parse_vary(args.vary)
+    if args.seeds < 1:
+        raise DbmcError(f"--seeds {args.seeds} must be >= 1")
+    data, base = scenario_args.scenario_data(args)
+    if base is not None and data.get("graph", {}).get("kind") == "file":
+        data["graph"]["path"] = str((base / data["graph"]["path"]).resolve())
+    for v in values:  # fail fast, before any process starts, on a bad key or value
+        d = json.loads(json.dumps(data))
+        scenario.override(d, f"{key}={v}")
+        scenario.from_dict(d)
+    jobs = [(v, s) for v in values for s in range(args.seeds)]
+    rows: list[dict[str, Any]] = []
+    with (
+        ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool,
+        tqdm(total=len(jobs), unit="run", desc="sweep", disable=args.no_progress or None) as bar,
+    ):
+        futures = [pool.submit(one_run, data, key, v, s) for v, s in jobs]
+        for f in as_completed(futures):
+            rows.append(f.result())
+            bar.update()
+    order = {v: i for i, v in enumerate(values)}
+    rows.sort(key=lambda r: (order[r["value"]], r["seed"]))
+    print_table(key, rows)
+    if args.out:
+        with report.atomic_path(args.out / "sweep.json", ".json") as tmp:
+            tmp.write_text(json.dumps({"key": key, "values": values, "runs": rows}, indent=2))
+        plot(args.out / "sweep.png", key, values, rows)
+        print(f"  table and plot: {args.out / 'sweep.json'}, {args.out / 'sweep.png'}")
+    return 1 if any(r["checks_failed"] for r in rows) else 0
+
+
+def _mean(xs: list[float | None]) -> float | None:
+    vals = [x for x in xs if x is not None]
+    return sum(vals) / len(vals) if vals and len(vals) == len(xs) else None
+
+
+def _f(v: Any) -> str:
+    return "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+
+
+def aggregate(values: list[str], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    out = []
+    for v in values:
+        rs = [r for r in rows if r["value"] == v]
+        out.append(
+            {
+                "value": v,
+                "runs": len(rs),
+                "settle_time": _mean([r["settle_time"] for r in rs]),
+                "settled": sum(r["settle_time"] is not None for r in rs),
+                "settle_bound": _mean([r["settle_bound"] for r in rs]),
+                "steady": _mean([r["steady_max_abs_error"] for r in rs]),
+                "band": _mean([r["band"] for r in rs]),
+                "failed": sum(r["checks_failed"] > 0 for r in rs),
+            }
+        )
+    return out
+
+
+def print_table(key: str, rows: list[dict[str, Any]]) -> None:
+    values = list(dict.fromkeys(r["value"] for r in rows))
+    print(
+        f"  {key:>16} {'runs':>5} {'settled':>8} {'settle t':>10} {'bound':>10} "
+        f"{'steady max|e|':>14} {'band':>10} {'failed':>7}"
+    )
+    for a in aggregate(values, rows):
+        print(
+            f"  {a['value']:>16} {a['runs']:>5} {a['settled']:>8} {_f(a['settle_time']):>10} "
+            f"{_f(a['settle_bound']):>10} {_f(a['steady']):>14} {_f(a['band']):>10} {a['failed']:>7}"
+        )
+
+
+def plot(path: Path, key: str, values: list[str], rows: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def num(v: str) -> float:
+        try:
+            return float(v)
+        except ValueError:
+            return float("nan")
+
+    xs = [num(v) for v in values]
+    categorical = any(math.isnan(x) for x in xs)
+    pos = list(range(len(values))) if categorical else xs
+    agg = aggregate(values, rows)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    for r in rows:
+        x = pos[values.index(r["value"])]
+        if r["settle_time"] is not None:
+            a1.plot(x, r["settle_time"], "o", color="C0", alpha=0.4, ms=4)
+        a2.plot(x, max(r["steady_max_abs_error"], 1e-17), "o", color="C1", alpha=0.4, ms=4)
+    a1.plot(
+        pos,
+        [a["settle_time"] if a["settle_time"] is not None else float("nan") for a in agg],
+        "-",
+        color="C0",
+        label="measured settle time (mean)",
+    )
+    if any(a["settle_bound"] is not None for a in agg):
+        a1.plot(
+            pos,
+            [a["settle_bound"] if a["settle_bound"] is not None else float("nan") for a in agg],
+            "--",
+            color="r",
+            label="theorem's bound",
+        )
+    a2.semilogy(pos, [max(a["steady"] or 1e-17, 1e-17) for a in agg], "-", color="C1", label="steady max |e|")
+    a2.semilogy(pos, [max(a["band"] or 1e-17, 1e-17) for a in agg], "--", color="r", label="band")
+    for ax, title in ((a1, "settle time [s]"), (a2, "steady max |e|")):
+        ax.set_xlabel(key)
+        ax.set_title(title)
+        if categorical:
+            ax.set_xticks(pos, values)
+        elif all(x > 0 for x in xs) and max(xs) / min(xs) > 50:
+            ax.set_xscale("log")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    with report.atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
