@@ -5,8 +5,9 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
-# rerun sends no usage data from anything started here.
-export RERUN_ANALYTICS := false
+# rerun sends no usage data from anything started here: it stays silent when
+# CI is set, and the install step switches its analytics off for good.
+export CI ?= true
 
 .PHONY: demo test lint bench install clean
 
@@ -14,7 +15,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev,plots]'
-	-$(BIN)/rerun analytics disable >/dev/null 2>&1
+	-CI=true $(BIN)/rerun analytics disable >/dev/null 2>&1
 	touch $(STAMP)
 
 install: $(STAMP)
