@@ -62,7 +62,7 @@ def test_figures_writes_a_png_per_scenario_and_the_report(tmp_path: Path) -> Non
         str(tmp_path),
         *[a for o in only for a in ("--only", o)],
         "--set",
-        "run.duration=400",
+        "run.duration=760",
         "--no-progress",
     )
     assert r.returncode == 0, r.stdout + r.stderr
