@@ -21,7 +21,9 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/dbmc simulate --out $(OUT)/demo.npz --plot $(OUT)/demo.png
+	$(BIN)/dbmc launch --run-id demo --out $(OUT)/demo.npz --plot $(OUT)/demo.png \
+		--record $(OUT)/demo.mcap --rrd $(OUT)/demo.rrd
+	$(BIN)/dbmc info $(OUT)/demo.mcap
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from dbmc.gains import PPT, PT, Nominal
+from dbmc.gains import PPT, PT, Gain, Nominal
 from dbmc.simulate import Result, Segment
 from dbmc.truth import distances
 
@@ -49,18 +49,23 @@ def ppt_bound(diameter: int, delta: float, e_max0: float) -> float:
     return (diameter - 1) * delta / (1.0 + delta) * max(0.0, e_max0)
 
 
+def unperturbed_band(gain: Gain, diameter: int, max_e_start: float, scale: float) -> float:
+    """The settle band of an unperturbed segment: the PPT bound, 1e-9 for PT,
+    else 1e-3·scale. Needs only what a live stream knows."""
+    if isinstance(gain, PPT):
+        return max(ppt_bound(diameter, gain.delta, max_e_start), PT_ATOL)
+    if isinstance(gain, PT):
+        return PT_ATOL
+    return 1e-3 * scale
+
+
 def default_band(res: Result, seg: Segment) -> float:
     """The band a settle time is measured into: the theorem's where it has one,
     the weight envelope on a perturbed segment, else 1e-3·scale."""
     scale = max(1.0, float(np.max(np.abs(res.x0))))
-    gain = res.gain
     if seg.perturbed and res.bounds is not None:
         return float(np.max(envelope(res, seg))) + 1e-3 * scale
-    if isinstance(gain, PPT):
-        return max(ppt_bound(seg.truth.diameter, gain.delta, float(res.max_e[seg.start])), PT_ATOL)
-    if isinstance(gain, PT):
-        return PT_ATOL
-    return 1e-3 * scale
+    return unperturbed_band(res.gain, seg.truth.diameter, float(res.max_e[seg.start]), scale)
 
 
 def _monotone(name: str, v: np.ndarray, tol: float) -> Check:

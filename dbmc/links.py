@@ -16,12 +16,15 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dbmc import counter_rng
 from dbmc.errors import DbmcError
-from dbmc.topology import Topology
+
+if TYPE_CHECKING:  # annotations only: agent hosts import this module without networkx
+    from dbmc.topology import Topology
 
 
 @dataclass(frozen=True)

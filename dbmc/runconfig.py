@@ -13,14 +13,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dbmc.gains import Gain, from_params
 from dbmc.links import Links
 from dbmc.perturb import PerturbationSpec
-from dbmc.scenario import Prepared
+
+if TYPE_CHECKING:  # annotations only: agent hosts import this module without networkx
+    from dbmc.scenario import Prepared
 
 FORMAT = 1
 

@@ -22,14 +22,30 @@ import math
 import struct
 from dataclasses import dataclass
 
+import numpy as np
+
 MAGIC = b"DBMC"
 VERSION = 1
 _FMT = struct.Struct("<4sIqddiI")
 SIZE = _FMT.size
+#: The same layout as a numpy record, to check and read many messages at once.
+DTYPE = np.dtype(
+    {
+        "names": ["magic", "version", "round", "t", "x", "epoch", "node"],
+        "formats": ["S4", "<u4", "<i8", "<f8", "<f8", "<i4", "<u4"],
+        "offsets": [0, 4, 8, 16, 24, 32, 36],
+        "itemsize": SIZE,
+    }
+)
 
 
 class WireError(ValueError):
-    """A message that does not parse; receivers drop and count it."""
+    """A message that does not parse; receivers drop and count it by ``reason``
+    (``"non_finite"`` for a NaN or infinite state or time, else ``"malformed"``)."""
+
+    def __init__(self, message: str, reason: str = "malformed") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,7 +77,16 @@ def decode(data: bytes | bytearray | memoryview) -> State:
     if version != VERSION:
         raise WireError(f"state message version {version}, this build reads {VERSION}")
     if not (math.isfinite(x) and math.isfinite(t)):
-        raise WireError("state message carries NaN or infinity")
+        raise WireError("state message carries NaN or infinity", "non_finite")
     if round_ < 0:
         raise WireError(f"state message has a negative round {round_}")
     return State(node, round_, t, x, epoch)
+
+
+def decode_many(data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Parse concatenated state messages (``len(data)`` a multiple of ``SIZE``):
+    the records (``DTYPE``) and, per record, whether ``decode`` accepts it."""
+    rec = np.frombuffer(data, dtype=DTYPE)
+    ok = (rec["magic"] == MAGIC) & (rec["version"] == VERSION) & (rec["round"] >= 0)
+    ok &= np.isfinite(rec["x"]) & np.isfinite(rec["t"])
+    return rec, ok

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -59,12 +60,26 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
-def runner_for(name: str) -> Callable[[Prepared], Result]:
+def runner_for(name: str, out: Path) -> Callable[[Prepared], Result]:
+    """The reference simulator, or a real swarm (``dbmc launch``) that also
+    records ``<out>/<scenario>.mcap``."""
     if name == "simulate":
         return reference
-    from orchestrator.api import run_swarm  # the swarm needs the orchestrator package
+    from orchestrator.swarm import Options, Swarm
 
-    return lambda p: run_swarm(p, progress=False).result
+    def swarm(p: Prepared) -> Result:
+        run_id = p.scenario.run.run_id
+        opts = Options(
+            run=run_id,
+            procs=p.scenario.run.procs or os.cpu_count() or 1,
+            record=out / f"{p.scenario.name}.mcap",
+        )
+        outcome = Swarm(p, opts).run()
+        if outcome.result is None or outcome.reason != "done":
+            raise DbmcError(f"swarm run {outcome.reason}: {outcome.error}")
+        return outcome.result
+
+    return swarm
 
 
 def scenario_files(folder: Path, only: list[str]) -> list[Path]:
@@ -86,7 +101,7 @@ def scenario_files(folder: Path, only: list[str]) -> list[Path]:
 
 def run(args: argparse.Namespace) -> int:
     files = scenario_files(args.scenarios, args.only)
-    run_one = runner_for(args.runner)
+    run_one = runner_for(args.runner, args.out)
     rows: list[dict[str, Any]] = []
     with tqdm(files, unit="scenario", desc="figures", disable=args.no_progress or None) as bar:
         for f in bar:
@@ -99,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
         f"figures and report in {args.out}"
     )
     for r in failed:
-        print(f"  {r['scenario']}: {r['status']}: {r.get('error', '')}")
+        why = r.get("error") or ", ".join(c["name"] for c in r["checks"] if c["passed"] is False)
+        print(f"  {r['scenario']}: {r['status']}: {why}")
     return 1 if failed else 0
 
 

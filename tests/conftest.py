@@ -2,6 +2,49 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
+from collections.abc import Iterator
+
+import psutil
+import pytest
 
 os.environ.setdefault("CI", "true")
+
+
+# -- swarm fixtures (tests/test_swarm*.py) -------------------------------------
+# Named swarm_*: every process a swarm test starts is registered here and,
+# with all its descendants, killed and reaped at teardown, whatever happened.
+
+
+@pytest.fixture
+def swarm_procs() -> Iterator[list[subprocess.Popen[bytes]]]:
+    """Processes a test started (in their own sessions); reaped at teardown."""
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        yield procs
+    finally:
+        for proc in procs:
+            try:
+                family = [psutil.Process(proc.pid), *psutil.Process(proc.pid).children(recursive=True)]
+            except psutil.NoSuchProcess:
+                family = []
+            for member in family:
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    member.send_signal(signal.SIGKILL)
+            psutil.wait_procs(family, timeout=10)
+            proc.wait(timeout=10)
+
+
+@pytest.fixture
+def swarm_router() -> Iterator[str]:
+    """An embedded Zenoh router on a free loopback port; yields its endpoint."""
+    from agent import net
+
+    session, endpoint = net.open_router()
+    try:
+        yield endpoint
+    finally:
+        session.close()

@@ -1,0 +1,5 @@
+import sys
+
+from agent.host import main
+
+sys.exit(main())

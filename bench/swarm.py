@@ -1,0 +1,154 @@
+"""Swarm benchmark (issue 3), all in one run through one embedded Zenoh router.
+
+- ceiling: one publisher process (500 publishers, one per key, 40-byte
+  messages, reliable + blocking like the agents) and one subscriber process
+  (a ``state/*`` FifoChannel, like a host): messages per second delivered;
+- swarm: ``dbmc launch --connect`` of the paper's 500-node PPT experiment in
+  lockstep for 2,000 rounds: agent-rounds per second, state messages
+  delivered per second (to the hosts and to the orchestrator's collector),
+  that rate over the ceiling, and each host's peak memory;
+- realtime: the largest swarm (RGG at the paper's density) that keeps 20
+  ticks per sim second at speed 1 with fewer than 1% missed ticks.
+
+Targets: swarm deliveries >= 50% of the ceiling, >= 30,000 agent-rounds/s.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from typing import Any
+
+import zenoh
+
+from agent import net
+from dbmc import wire
+
+CEILING_MESSAGES = 400_000
+CEILING_KEYS = 500
+SWARM_DURATION = 20.0  # 2,000 rounds of Δ = 0.01
+REALTIME_SIZES = (400, 800, 1600, 3200, 6400, 12800)
+REALTIME_DURATION = 5.0  # 100 ticks at Δ = 0.05
+
+
+def child(role: str, endpoint: str, count: int) -> None:
+    """One side of the ceiling measurement (run as ``python -m bench.swarm``)."""
+    with zenoh.open(net.config("client", connect=endpoint)) as s:
+        if role == "pub":
+            pubs = [s.declare_publisher(f"bench/state/{i}", **net.RELIABLE) for i in range(CEILING_KEYS)]
+            time.sleep(1.0)  # the subscriber's declaration reaches the router
+            buf = bytearray(wire.SIZE)
+            for k in range(count // CEILING_KEYS):
+                for i, pub in enumerate(pubs):
+                    wire.pack_into(buf, i, k, k * 0.01, 1.0, 0)
+                    pub.put(buf)
+            time.sleep(1.0)
+            return
+        sub = s.declare_subscriber("bench/state/*", zenoh.handlers.FifoChannel(1 << 16))
+        print("ready", flush=True)
+        sub.recv()
+        t0, got = time.perf_counter(), 1
+        while got < count:
+            sample = sub.recv()
+            sample.payload.to_bytes()
+            got += 1
+        print(json.dumps({"rate": (got - 1) / (time.perf_counter() - t0)}), flush=True)
+
+
+def ceiling(endpoint: str) -> float:
+    cmd = [sys.executable, "-m", "bench.swarm"]
+    count = str(CEILING_MESSAGES)
+    sub = subprocess.Popen([*cmd, "sub", endpoint, count], stdout=subprocess.PIPE, text=True)
+    try:
+        assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
+        subprocess.run([*cmd, "pub", endpoint, count], check=True, timeout=300)
+        out, _ = sub.communicate(timeout=120)
+        return float(json.loads(out)["rate"])
+    finally:
+        sub.kill()
+        sub.wait()
+
+
+def launch(endpoint: str, *args: str) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "dbmc_cli", "launch", "--connect", endpoint, "--no-record"]
+    done = subprocess.run(
+        [*cmd, "--no-progress", "--json", *args], capture_output=True, text=True, timeout=1800
+    )
+    if not done.stdout:
+        raise RuntimeError(f"dbmc launch exited {done.returncode}: {done.stderr.strip()}")
+    doc = json.loads(done.stdout)
+    if doc["reason"] != "done":
+        raise RuntimeError(f"dbmc launch {doc['reason']}: {doc['error']}")
+    return doc
+
+
+def realtime_ok(endpoint: str, n: int) -> tuple[bool, float]:
+    """Whether an n-node swarm keeps 20 ticks per sim second; its missed-tick share."""
+    doc = launch(
+        endpoint,
+        "--clock",
+        "realtime",
+        "--speed",
+        "1",
+        "--dt",
+        "0.05",
+        "--duration",
+        str(REALTIME_DURATION),
+        "--run-id",
+        f"rt{n}",
+        "--set",
+        f"graph.n={n}",
+        "--set",
+        f"graph.width={4.0 * n / 500}",
+        "--set",
+        "graph.max_tries=1000",
+    )
+    ticks = sum(h["rounds"] for h in doc["hosts"].values())
+    missed = sum(h["missed_ticks"] for h in doc["hosts"].values())
+    share = missed / max(1, ticks)
+    return share < 0.01, share
+
+
+def main() -> None:
+    session, endpoint = net.open_router()
+    with session:
+        raw = ceiling(endpoint)
+        print(f"  ceiling: 1 publisher -> router -> 1 subscriber, {wire.SIZE} B messages: {raw:,.0f} msg/s")
+        doc = launch(endpoint, "--duration", str(SWARM_DURATION), "--run-id", "bench")
+        s, hosts = doc["summary"], doc["hosts"]
+        agent_rounds = s["n"] * s["rounds"]
+        to_hosts = sum(h["received"] for h in hosts.values())
+        to_collector = doc["collector"]["states"]
+        delivered = (to_hosts + to_collector) / doc["run_s"]
+        sent = sum(h["sent"] for h in hosts.values())
+        run_s = doc["run_s"]
+        print(
+            f"  swarm: n={s['n']}, {s['rounds']} rounds, {len(hosts)} hosts, lockstep "
+            f"{s['protocol']['kind']}, {run_s:.1f} s from start to the last round"
+        )
+        print(f"    agent-rounds/s          {agent_rounds / run_s:>12,.0f}   (target >= 30,000)")
+        print(
+            f"    delivered states/s      {delivered:>12,.0f}   = {delivered / raw:.0%} of the ceiling "
+            f"(target >= 50%)"
+        )
+        print(f"      to the hosts          {to_hosts / run_s:>12,.0f}   (own agents locally, others by key)")
+        print(f"      to the collector      {to_collector / run_s:>12,.0f}")
+        print(f"    published states/s      {sent / run_s:>12,.0f}")
+        for h in sorted(hosts):
+            print(f"    host {h}: {hosts[h]['agents']} agents, peak RSS {hosts[h]['peak_rss_mb']:.0f} MB")
+        print(f"    theorem checks: {s['checks_passed']} passed, {s['checks_failed']} failed")
+        best = None
+        for n in REALTIME_SIZES:
+            ok, share = realtime_ok(endpoint, n)
+            verdict = "ok" if ok else "too many"
+            print(f"  realtime 20 ticks/sim s, n={n}: missed ticks {share:.2%} -> {verdict}")
+            if not ok:
+                break
+            best = n
+        print(f"  largest realtime swarm with < 1% missed ticks: {best or f'< {REALTIME_SIZES[0]}'} agents")
+
+
+if __name__ == "__main__":
+    child(sys.argv[1], sys.argv[2], int(sys.argv[3]))

@@ -1,0 +1,61 @@
+# A swarm across containers: a zenohd router, the orchestrator joining it,
+# two agent hosts and the recorder, all on one run id.
+#
+#   docker compose up            # then: docker compose logs -f orchestrator
+#
+# The dbmc services run this checkout (mounted at /app) in the official Python
+# image; the first start installs it. The orchestrator waits for the recorder's
+# token and for both hosts' agents before it starts the run, so the start order
+# of the containers does not matter. Outputs land in ./out.
+# tests/test_swarm_faults.py parses this file and checks every command
+# against the real argument parsers.
+
+x-dbmc: &dbmc
+  image: python:3.11-slim
+  working_dir: /app
+  volumes:
+    - .:/app
+  environment:
+    RERUN_ANALYTICS: "false"
+    CI: "true"
+  entrypoint: ["sh", "-c", "pip install --quiet --root-user-action=ignore -e . && exec \"$$@\"", "dbmc"]
+  depends_on: [router]
+
+services:
+  router:
+    # Zenoh's own router (zenohd); it listens on tcp/7447. Use a 1.x image: the
+    # Python side is eclipse-zenoh 1.x.
+    image: eclipse/zenoh:latest
+    ports: ["7447:7447"]
+
+  orchestrator:
+    <<: *dbmc
+    command:
+      - dbmc
+      - launch
+      - --connect
+      - tcp/router:7447
+      - --run-id
+      - compose
+      - --procs
+      - "2"
+      - --external-hosts
+      - --external-recorder
+      - --startup-timeout
+      - "300"
+      - --no-progress
+      - --out
+      - out/compose.npz
+
+  agent-0:
+    <<: *dbmc
+    command: [python, -m, agent, --connect, tcp/router:7447, --run, compose, --host, h0, --config-timeout, "300"]
+
+  agent-1:
+    <<: *dbmc
+    command: [python, -m, agent, --connect, tcp/router:7447, --run, compose, --host, h1, --config-timeout, "300"]
+
+  recorder:
+    <<: *dbmc
+    command:
+      [python, -m, recorder, --connect, tcp/router:7447, --run, compose, --out, out/compose.mcap, --config-timeout, "300"]

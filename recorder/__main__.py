@@ -1,0 +1,5 @@
+import sys
+
+from recorder.record import main
+
+sys.exit(main())

@@ -1,0 +1,169 @@
+"""Publishing a run on Zenoh the way a swarm does, without agents.
+
+``Publisher`` serves the config and the truth as queryables and puts truth,
+events, states (``dbmc.wire``) and the stop message on the run's keys. It
+drives ``dbmc replay --republish`` (a recording, live again under a new run
+id) and the recorder's tests and benchmark (``reference_feed``: a
+reference-simulator run, message for message what a lockstep swarm publishes).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from dbmc import keys, runconfig, wire
+from dbmc.errors import DbmcError
+from dbmc.scenario import Prepared
+from dbmc.simulate import reference
+
+#: Nothing dropped: a full queue blocks the publisher (the default congestion control drops).
+_BLOCK = zenoh.CongestionControl.BLOCK
+
+
+class Publisher:
+    """A run's orchestrator side and its agents' publishers, on one session."""
+
+    def __init__(
+        self, session: zenoh.Session, run: str, describe: dict[str, Any], truths: list[dict[str, Any]]
+    ) -> None:
+        self.session, self.run = session, run
+        self.ids: list[str] = list(describe["ids"])
+        self._config = json.dumps({**describe, "run": run}).encode()
+        self._truths = [json.dumps(t).encode() for t in truths]
+        self._queryables = [
+            session.declare_queryable(keys.ctrl(run, "config"), self._reply_config),
+            session.declare_queryable(keys.truth(run), self._reply_truth),
+        ]
+        self._states = [
+            session.declare_publisher(
+                keys.state(run, i), congestion_control=_BLOCK, reliability=zenoh.Reliability.RELIABLE
+            )
+            for i in self.ids
+        ]
+        self.published = 0
+
+    def _reply_config(self, q: zenoh.Query) -> None:
+        q.reply(q.key_expr, self._config)
+
+    def _reply_truth(self, q: zenoh.Query) -> None:
+        for t in self._truths:
+            q.reply(q.key_expr, t)
+
+    def wait_recorder(self, timeout: float) -> None:
+        """Block until a recorder of this run declared its liveliness token."""
+        deadline = time.monotonic() + timeout
+        key = keys.recorder_alive(self.run)
+        while time.monotonic() < deadline:
+            if any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0)):
+                return
+            time.sleep(0.05)
+        raise DbmcError(f"no recorder for run {self.run!r} appeared within {timeout:g} s ({key})")
+
+    def put_truths(self) -> None:
+        for t in self._truths:
+            self.session.put(keys.truth(self.run), t, congestion_control=_BLOCK)
+
+    def put_json(self, rel: str, obj: Any) -> None:
+        """A JSON message on ``dbmc/<run>/<rel>``."""
+        self.session.put(
+            f"{keys.run_root(self.run)}/{rel}", json.dumps(obj).encode(), congestion_control=_BLOCK
+        )
+
+    def state(self, index: int, payload: bytes) -> None:
+        self._states[index].put(payload)
+        self.published += 1
+
+    def stop(self, reason: str = "done") -> None:
+        self.put_json(
+            "ctrl/stop",
+            {"reason": reason, "published": self.published, "per_host": {"publisher": self.published}},
+        )
+
+    def close(self) -> None:
+        for q in self._queryables:
+            q.undeclare()
+        for p in self._states:
+            p.undeclare()
+
+
+@dataclass(frozen=True, eq=False)
+class Feed:
+    """What a lockstep swarm of a prepared scenario publishes."""
+
+    describe: dict[str, Any]
+    truths: list[dict[str, Any]]
+    x: np.ndarray  # (rounds+1, n): every node's state after every round
+    epochs: np.ndarray  # (rounds+1,)
+    events: dict[int, list[tuple[str, dict[str, Any]]]]  # round -> [(rel key, message)]
+    dt: float
+
+    def payloads(self, k: int) -> Iterator[tuple[int, bytes]]:
+        t, ep = k * self.dt, int(self.epochs[k])
+        for i, x in enumerate(self.x[k].tolist()):
+            yield i, wire.encode(wire.State(i, k, t, x, ep))
+
+
+def reference_feed(p: Prepared, run: str) -> Feed:
+    """Run the reference simulator keeping every round, and lay it out as messages."""
+    need_mb = (p.rounds + 1) * p.topo.n * 8 / 1e6 + 1
+    sc = replace(p.scenario, run=replace(p.scenario.run, record_budget_mb=need_mb))
+    res = reference(replace(p, scenario=sc))
+    assert len(res.rec_rounds) == p.rounds + 1
+    dt = sc.run.dt
+    truths: list[dict[str, Any]] = []
+    for seg in res.segments:
+        if truths and tuple(truths[-1]["sources"]) == seg.sources:
+            continue
+        tr = seg.truth
+        truths.append(
+            {
+                "round": seg.start,
+                "t": seg.start * dt,
+                "sources": list(seg.sources),
+                "x_star": tr.x_star.tolist(),
+                "diameter": tr.diameter,
+                "zeta": tr.zeta,
+            }
+        )
+    events: dict[int, list[tuple[str, dict[str, Any]]]] = {}
+    for e in runconfig.timeline(p):
+        if e["sources"] is not None:
+            events.setdefault(e["round"], []).append(
+                ("event/sources", {"round": e["round"], "t": e["t"], "sources": e["sources"]})
+            )
+        if e["perturbation"] is not None:
+            events.setdefault(e["round"], []).append(
+                ("event/perturbation", {"round": e["round"], "t": e["t"], "on": e["perturbation"]})
+            )
+    epochs = np.array([p.gain.epoch(k * dt) for k in range(p.rounds + 1)], dtype=np.int64)
+    return Feed(runconfig.describe(p, run), truths, res.rec_x, epochs, events, dt)
+
+
+def publish_feed(
+    pub: Publisher, feed: Feed, round_period: float = 0.0, cancel: threading.Event | None = None
+) -> None:
+    """Truth, then round by round the events and states (``round_period`` wall
+    seconds a round, 0 = as fast as Zenoh takes them), then stop; ``cancel``
+    ends it early, without a stop message."""
+    pub.put_truths()
+    t0 = time.monotonic()
+    for k in range(len(feed.x)):
+        if cancel is not None and cancel.is_set():
+            return
+        for rel, msg in feed.events.get(k, []):
+            pub.put_json(rel, msg)
+        for i, payload in feed.payloads(k):
+            pub.state(i, payload)
+        if round_period > 0:
+            delay = t0 + (k + 1) * round_period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    pub.stop()

@@ -1,0 +1,159 @@
+"""``dbmc info``: what a recording holds, and the theorem checks on it.
+
+The run is rebuilt from the recording alone: the scenario from the config,
+the graph from ``recorder/topology`` (else from the scenario), prepared with
+``dbmc.scenario``; the recorded states, round by round, go through
+``dbmc.simulate.Trajectory`` and ``dbmc_cli.report.summary`` — the very
+checks ``dbmc simulate`` makes. A node whose state of a round is missing
+keeps its previous one (its x(0) from the scenario before any).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from dbmc import scenario
+from dbmc.errors import DbmcError
+from dbmc.perturb import Perturbation
+from dbmc.simulate import Result, Trajectory
+from dbmc_cli import report
+from recorder import graph as graph_mod
+from recorder.reader import Recording
+
+
+def prepared(rec: Recording) -> scenario.Prepared:
+    try:
+        sc = scenario.from_dict(rec.describe["scenario"])
+        g = (
+            graph_mod.from_message(rec.topology)
+            if rec.topology is not None
+            else graph_mod.from_scenario(rec.describe)
+        )
+        p = scenario.prepare(sc, g)
+    except (DbmcError, KeyError, TypeError) as exc:
+        raise DbmcError(f"{rec.path}: cannot rebuild the run from the recording ({exc})") from None
+    if list(p.topo.ids) != rec.ids:
+        raise DbmcError(f"{rec.path}: the recorded graph does not match the recorded config")
+    return p
+
+
+def trajectory(rec: Recording, p: scenario.Prepared) -> tuple[Result | None, dict[str, int]]:
+    """The recorded states as a Result (None without any state), and how complete they were."""
+    n = p.topo.n
+    if not len(rec.round):
+        return None, {"rounds_recorded": 0, "missing": 0, "duplicates": 0}
+    order = np.lexsort((rec.index, rec.round))
+    k_all, i_all, x_all = rec.round[order], rec.index[order], rec.x[order]
+    last = int(min(k_all[-1], p.rounds))
+    sc = p.scenario
+    spec = sc.perturbation
+    bounds = Perturbation(spec, p.topo.weight, p.topo.link_keys if spec.active else p.topo.weight).bounds
+    traj = Trajectory(
+        p.topo, p.gain, sc.run.dt, p.truth.sources, last, p.events, sc.run.record_budget_mb * 1e6, bounds
+    )
+    x = p.x0.copy()
+    edges = np.searchsorted(k_all, np.arange(last + 2))
+    unique = 0
+    for k in range(last + 1):
+        lo, hi = edges[k], edges[k + 1]
+        idx = i_all[lo:hi]
+        x[idx] = x_all[lo:hi]
+        unique += len(np.unique(idx))
+        traj.add(k, x)
+    counted = int(edges[last + 1])
+    return traj.result(), {
+        "rounds_recorded": last + 1,
+        "missing": (last + 1) * n - unique,
+        "duplicates": counted - unique,
+    }
+
+
+def summarize(rec: Recording) -> dict[str, Any]:
+    """Everything ``dbmc info`` shows. The run's content is at the top level;
+    what belongs to this file (path, run id, wall times, stream lag) is under
+    ``recording``, so a replay's recording has the same top level."""
+    p = prepared(rec)
+    res, completeness = trajectory(rec, p)
+    counts = rec.counts or {}
+    stop = next((o.obj for o in reversed(rec.others) if o.rel == "ctrl/stop"), None)
+    published = counts.get("published", None if stop is None else stop.get("published"))
+    states = len(rec.round)
+    malformed = int(rec.channels.get("recorder/malformed", 0))
+    state_channels = len(np.unique(rec.index))
+    out: dict[str, Any] = {
+        "scenario": p.scenario.name,
+        "protocol": p.gain.params(),
+        "clock": p.scenario.run.clock,
+        "n": p.topo.n,
+        "edges": p.topo.n_edges,
+        "dt": p.scenario.run.dt,
+        "rounds_planned": p.rounds,
+        "duration_planned": p.rounds * p.scenario.run.dt,
+        "channels": dict(sorted(rec.channels.items())),
+        "state_channels": state_channels,
+        "states": {
+            "published": published,
+            "recorded": states,
+            "malformed": malformed,
+            "lost": None if not isinstance(published, int) else max(0, published - states - malformed),
+            **completeness,
+        },
+    }
+    if res is not None:
+        out.update(report.summary(p, res))
+    log_ns = rec.log_ns
+    out["recording"] = {
+        "path": str(rec.path),
+        "run": rec.run,
+        "finished": rec.finished,
+        "problem": rec.problem,
+        "reason": counts.get("reason"),
+        "library": rec.library,
+        "started": rec.meta.get("started"),
+        "wall_duration_s": float((log_ns.max() - log_ns.min()) / 1e9) if len(log_ns) else 0.0,
+        "rerun_lag_max_s": counts.get("rerun_lag_max_s"),
+        "file_bytes": rec.path.stat().st_size,
+        "bytes_per_state": rec.path.stat().st_size / states if states else None,
+    }
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def print_info(s: dict[str, Any]) -> None:
+    r = s["recording"]
+    st = s["states"]
+    status = "finished" if r["finished"] else f"NOT FINISHED: {r['problem']}"
+    print(f"  recording           {r['path']} (run {r['run']}, {status})")
+    if r["reason"]:
+        print(f"  stopped by          {r['reason']}")
+    print(
+        f"  wall duration       {_fmt(r['wall_duration_s'])} s, {r['file_bytes']} bytes "
+        f"({_fmt(r['bytes_per_state'])} per state)"
+    )
+    print(f"  nodes / edges       {s['n']} / {s['edges']}   clock {s['clock']}")
+    lost = "unknown (no ctrl/stop recorded)" if st["lost"] is None else st["lost"]
+    print(
+        f"  states              {st['recorded']} recorded, published {_fmt(st['published'])}, lost {lost}, "
+        f"malformed {st['malformed']}"
+    )
+    print(
+        f"  rounds              {st['rounds_recorded']} of {s['rounds_planned'] + 1} recorded; "
+        f"(node, round) missing {st['missing']}, duplicates {st['duplicates']}"
+    )
+    print("  messages per channel")
+    for ch, c in s["channels"].items():
+        extra = f"  ({s['state_channels']} channels)" if ch == "state/*" else ""
+        print(f"    {ch:<28} {c}{extra}")
+    if "checks" not in s:
+        print("  no states recorded: no errors or checks")
+        return
+    report.print_summary(s)

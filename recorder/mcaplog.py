@@ -1,0 +1,254 @@
+"""The MCAP layout of a DBMC recording, defined once: topics, schemas, metadata.
+
+Every message is JSON (message encoding ``json``) with a JSON Schema (schema
+encoding ``jsonschema``), so Foxglove opens and plots a recording without
+plugins and ``mcap`` readers decode it with ``JsonDecoderFactory``.
+
+Topics are the Zenoh keys with a leading ``/`` (``/dbmc/<run>/state/<node>``),
+one channel per key. A state's wire payload (``dbmc.wire``) becomes
+``{"node", "index", "round", "t", "x", "epoch", "e"}`` on its node's channel;
+JSON payloads (config, truth, events, control, host stats) are written as
+received. The recorder adds ``/dbmc/<run>/recorder/{topology,errors,malformed}``.
+
+Times: log time = receive time (ns since the Unix epoch, wall clock);
+publish time = the sender's sim time in ns (a state's ``t``; a JSON
+message's ``t`` field when it has one, else the receive time).
+
+Chunks are zstd-compressed, ``CHUNK_SIZE`` bytes uncompressed, and flushed at
+least every ``FLUSH_EVERY`` wall seconds: a recorder killed with SIGKILL
+loses at most the one chunk in memory. A finished file ends with a
+``dbmc.counts`` metadata record and the MCAP summary section.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from mcap.decoder import DecoderFactory
+from mcap.records import Schema
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from dbmc import __version__
+from dbmc.errors import DbmcError
+
+FORMAT = "1"
+LIBRARY = f"dbmc-recorder/{__version__}"
+#: Uncompressed chunk size: about 2,000 state messages, the most a SIGKILL can lose.
+CHUNK_SIZE = 256 * 1024
+#: Wall seconds between forced chunk flushes, so a slow run also reaches the disk.
+FLUSH_EVERY = 1.0
+#: Metadata records: written at the start, and at a proper finish.
+META_RECORDING = "dbmc.recording"
+META_COUNTS = "dbmc.counts"
+
+_ANY = {"type": "object", "additionalProperties": True}
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "dbmc.State": {
+        "type": "object",
+        "description": "An agent's state after round `round` (dbmc.wire decoded); e = x - x* of "
+        "the source set in force at that round (null before any truth arrived).",
+        "properties": {
+            "node": {"type": "string"},
+            "index": _INT,
+            "round": _INT,
+            "t": _NUM,
+            "x": _NUM,
+            "epoch": _INT,
+            "e": {"type": ["number", "null"]},
+        },
+        "required": ["node", "index", "round", "t", "x", "epoch", "e"],
+    },
+    "dbmc.Config": {**_ANY, "description": "dbmc.runconfig.describe(): the run's public description"},
+    "dbmc.Truth": {
+        "type": "object",
+        "description": "Ground truth of one source set, in force from round `round` on",
+        "properties": {
+            "round": _INT,
+            "t": _NUM,
+            "sources": {"type": "array", "items": {"type": "string"}},
+            "x_star": {"type": "array", "items": _NUM},
+            "diameter": _INT,
+            "zeta": {"type": ["number", "null"]},
+        },
+        "required": ["round", "sources", "x_star"],
+    },
+    "dbmc.Event": {**_ANY, "description": "A timeline event (source change, perturbation)"},
+    "dbmc.Control": {**_ANY, "description": "An orchestrator control message (start, stop, ...)"},
+    "dbmc.HostStats": {**_ANY, "description": "An agent host's statistics"},
+    "dbmc.Message": {**_ANY, "description": "Any other JSON message under dbmc/<run>/"},
+    "dbmc.Topology": {
+        "type": "object",
+        "description": "The compiled graph: ids in config order, undirected edges [i, j, w] (i < j)",
+        "properties": {
+            "ids": {"type": "array", "items": {"type": "string"}},
+            "edges": {"type": "array", "items": {"type": "array", "items": _NUM}},
+            "positions": {"type": ["array", "null"]},
+        },
+        "required": ["ids", "edges"],
+    },
+    "dbmc.Errors": {
+        "type": "object",
+        "description": "Per round: V+, V-, max |e| over the nodes heard from (`nodes` of n)",
+        "properties": {
+            "round": _INT,
+            "t": _NUM,
+            "v_plus": _NUM,
+            "v_minus": _NUM,
+            "max_abs": _NUM,
+            "nodes": _INT,
+        },
+        "required": ["round", "t", "v_plus", "v_minus", "max_abs", "nodes"],
+    },
+    "dbmc.Malformed": {
+        "type": "object",
+        "description": "A message on a DBMC key that could not be decoded",
+        "properties": {
+            "key": {"type": "string"},
+            "error": {"type": "string"},
+            "payload_hex": {"type": "string"},
+        },
+        "required": ["key", "error", "payload_hex"],
+    },
+}
+
+
+def topic(key: str) -> str:
+    return "/" + key
+
+
+def relative(topic_name: str, run: str) -> str:
+    """``/dbmc/<run>/state/7`` -> ``state/7``: a channel's name within its run."""
+    prefix = f"/dbmc/{run}/"
+    return topic_name[len(prefix) :] if topic_name.startswith(prefix) else topic_name
+
+
+def schema_for(rel: str) -> str:
+    """The schema of a channel, from its name relative to the run root."""
+    head = rel.split("/", 1)[0]
+    if rel == "ctrl/config":
+        return "dbmc.Config"
+    if rel == "recorder/topology":
+        return "dbmc.Topology"
+    if rel == "recorder/errors":
+        return "dbmc.Errors"
+    if rel == "recorder/malformed":
+        return "dbmc.Malformed"
+    return {
+        "state": "dbmc.State",
+        "truth": "dbmc.Truth",
+        "event": "dbmc.Event",
+        "ctrl": "dbmc.Control",
+        "host": "dbmc.HostStats",
+    }.get(head, "dbmc.Message")
+
+
+class JsonDecoderFactory(DecoderFactory):
+    """Decodes ``json`` messages for ``mcap`` readers (the library has none built in)."""
+
+    def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], Any] | None:
+        if message_encoding == MessageEncoding.JSON:
+            return json.loads
+        return None
+
+
+def sim_ns(t: float) -> int:
+    return max(0, round(t * 1e9))
+
+
+class McapLog:
+    """Writes one recording. ``state()`` is the hot path; everything else is JSON."""
+
+    def __init__(self, path: Path, run: str) -> None:
+        self.path, self.run = path, run
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._file = open(path, "wb")  # noqa: SIM115 (closed in finish/close)
+        except OSError as exc:
+            raise DbmcError(f"cannot write the recording {path}: {exc.strerror}") from None
+        self._w = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library=LIBRARY)
+        self._schema_ids = {
+            name: self._w.register_schema(name, SchemaEncoding.JSONSchema, json.dumps(s).encode())
+            for name, s in SCHEMAS.items()
+        }
+        self._channels: dict[str, int] = {}
+        self._states: dict[str, tuple[int, str]] = {}  # state key -> (channel, JSON head)
+        self._last_flush = time.monotonic()
+        self.finished = False
+        self._w.add_metadata(
+            META_RECORDING,
+            {
+                "format": FORMAT,
+                "run": run,
+                "recorder": LIBRARY,
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "log_time": "receive time, ns since the Unix epoch",
+                "publish_time": "sim time of the sender, ns (receive time when a message has none)",
+            },
+        )
+
+    def channel(self, key: str) -> int:
+        cid = self._channels.get(key)
+        if cid is None:
+            rel = relative(topic(key), self.run)
+            cid = self._w.register_channel(
+                topic(key), MessageEncoding.JSON, self._schema_ids[schema_for(rel)]
+            )
+            self._channels[key] = cid
+        return cid
+
+    def state(
+        self,
+        key: str,
+        node: str,
+        index: int,
+        recv_ns: int,
+        round_: int,
+        t: float,
+        x: float,
+        epoch: int,
+        e: float | None,
+    ) -> None:
+        """One decoded state message (floats written as shortest round-trip reprs: exact)."""
+        ch = self._states.get(key)
+        if ch is None:
+            ch = self._states[key] = (self.channel(key), f'{{"node":{json.dumps(node)},"index":{index},')
+        ev = "null" if e is None else repr(e)
+        data = f'{ch[1]}"round":{round_},"t":{t!r},"x":{x!r},"epoch":{epoch},"e":{ev}}}'.encode()
+        self._w.add_message(ch[0], recv_ns, data, max(0, round(t * 1e9)))
+
+    def message(self, key: str, recv_ns: int, obj: Any) -> None:
+        """A JSON message (publish time = its ``t`` when it has one)."""
+        t = obj.get("t") if isinstance(obj, dict) else None
+        pub = sim_ns(t) if isinstance(t, int | float) and t == t else recv_ns
+        self._w.add_message(self.channel(key), recv_ns, json.dumps(obj).encode(), pub)
+
+    def flush(self) -> None:
+        """Everything so far to the disk, as a complete chunk."""
+        self._w.flush()
+        self._last_flush = time.monotonic()
+
+    def maybe_flush(self, now: float) -> None:
+        if now - self._last_flush >= FLUSH_EVERY:
+            self._w.flush()
+            self._last_flush = now
+
+    def finish(self, counts: dict[str, Any]) -> None:
+        """Counts metadata, summary section, footer; the file is complete."""
+        self._w.add_metadata(META_COUNTS, {k: json.dumps(v) for k, v in counts.items()})
+        self._w.finish()
+        self._file.close()
+        self.finished = True
+
+    def close(self) -> None:
+        """Close without finishing (a crash path): the file stays readable up to its last chunk."""
+        if not self.finished and not self._file.closed:
+            self._w.flush()
+            self._file.close()

@@ -1,0 +1,186 @@
+"""Reading a recording back: one streaming pass over the MCAP file.
+
+The pass uses the non-seeking ``mcap`` stream reader, so a file whose
+recorder was killed reads up to its last complete chunk; such a file is
+reported as not finished (no ``dbmc.counts`` metadata, no footer).
+Missing, empty, foreign (not MCAP) and non-DBMC MCAP files are ``DbmcError``s.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from array import array
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from dbmc.errors import DbmcError
+from recorder.mcaplog import META_COUNTS, META_RECORDING, relative
+
+try:
+    from zstandard import ZstdError
+except ImportError:  # zstandard is a dependency; the fallback only keeps the except clause valid
+    ZstdError = ValueError  # type: ignore[misc,assignment]
+
+
+@dataclass
+class Other:
+    """A non-state message, in file order."""
+
+    rel: str  # topic relative to the run root, e.g. "truth", "event/sources"
+    log_ns: int
+    obj: Any
+
+
+@dataclass
+class Recording:
+    path: Path
+    run: str
+    describe: dict[str, Any]
+    meta: dict[str, str]
+    counts: dict[str, Any] | None
+    finished: bool
+    problem: str | None  # why the file is not finished
+    library: str
+    truths: list[dict[str, Any]] = field(default_factory=list)
+    topology: dict[str, Any] | None = None
+    channels: Counter[str] = field(default_factory=Counter)
+    others: list[Other] = field(default_factory=list)
+    # States, one entry per message, in file order.
+    index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    round: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    x: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    epoch: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    log_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def n(self) -> int:
+        return len(self.describe["ids"])
+
+    @property
+    def ids(self) -> list[str]:
+        return list(self.describe["ids"])
+
+
+def _not_dbmc(path: Path, why: str) -> DbmcError:
+    return DbmcError(
+        f"{path} is an MCAP file but not a DBMC recording ({why}); give a file written by "
+        f"dbmc record or dbmc launch"
+    )
+
+
+def read(path: Path) -> Recording:
+    """The whole recording; DbmcError for anything that is not a readable DBMC recording."""
+    if not path.exists():
+        raise DbmcError(f"{path}: no such file; give a .mcap recording (dbmc record / dbmc launch)")
+    if path.is_dir():
+        raise DbmcError(f"{path} is a folder; give a .mcap recording")
+    with open(path, "rb") as f:
+        magic = f.read(8)
+        if len(magic) < 8 or magic[1:5] != b"MCAP":
+            what = "empty" if not magic else "not an MCAP file"
+            raise DbmcError(f"{path} is {what}; give a .mcap recording from dbmc record")
+        f.seek(0)
+        return _read(path, f)
+
+
+def _read(path: Path, f: Any) -> Recording:
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}  # id -> (relative topic, schema name)
+    meta: dict[str, str] | None = None
+    counts: dict[str, Any] | None = None
+    describe: dict[str, Any] | None = None
+    footer = False
+    problem: str | None = None
+    library = ""
+    run = ""
+    cols = {k: array("q") for k in ("index", "round", "epoch", "log_ns")}
+    fcols = {k: array("d") for k in ("t", "x")}
+    rec_truths: list[dict[str, Any]] = []
+    topology = None
+    counter: Counter[str] = Counter()
+    others: list[Other] = []
+    reader = StreamReader(f, record_size_limit=1 << 30)
+    try:
+        for r in reader.records:
+            if isinstance(r, Message):
+                rel, schema = channels[r.channel_id]
+                if schema == "dbmc.State":
+                    s = json.loads(r.data)
+                    cols["index"].append(s["index"])
+                    cols["round"].append(s["round"])
+                    cols["epoch"].append(s["epoch"])
+                    cols["log_ns"].append(r.log_time)
+                    fcols["t"].append(s["t"])
+                    fcols["x"].append(s["x"])
+                    counter["state/*"] += 1
+                    continue
+                obj = json.loads(r.data)
+                counter[rel] += 1
+                if rel == "ctrl/config" and describe is None:
+                    describe = obj
+                elif rel == "truth":
+                    rec_truths.append(obj)
+                elif rel == "recorder/topology":
+                    topology = obj
+                if not rel.startswith("recorder/"):
+                    others.append(Other(rel, r.log_time, obj))
+            elif isinstance(r, Schema):
+                schemas[r.id] = r.name
+            elif isinstance(r, Channel):
+                if meta is None:
+                    raise _not_dbmc(path, "no dbmc.recording metadata before its channels")
+                channels[r.id] = (relative(r.topic, run), schemas.get(r.schema_id, ""))
+            elif isinstance(r, Metadata):
+                if r.name == META_RECORDING:
+                    meta = dict(r.metadata)
+                    run = meta.get("run", "")
+                elif r.name == META_COUNTS:
+                    counts = {k: json.loads(v) for k, v in r.metadata.items()}
+            elif isinstance(r, Footer):
+                footer = True
+            elif isinstance(r, Header):
+                library = r.library
+    except (McapError, struct.error, ZstdError, EOFError) as exc:
+        problem = f"the file ends early or is damaged ({type(exc).__name__}: {exc})"
+    except (KeyError, ValueError, TypeError) as exc:
+        raise _not_dbmc(path, f"a message does not follow the DBMC layout: {exc}") from None
+    if meta is None:
+        if problem:
+            raise DbmcError(f"{path}: {problem}, before anything of a recording could be read")
+        raise _not_dbmc(path, "no dbmc.recording metadata")
+    if describe is None:
+        raise DbmcError(
+            f"{path}: the recording has no run config"
+            + (f"; {problem}" if problem else "")
+            + " (was the recorder killed right after starting?)"
+        )
+    if problem is None and (not footer or counts is None):
+        problem = "the recorder did not finish the file (no dbmc.counts metadata)"
+    out = Recording(
+        path,
+        run,
+        describe,
+        meta,
+        counts,
+        problem is None,
+        problem,
+        library,
+        rec_truths,
+        topology,
+        counter,
+        others,
+    )
+    for k, v in cols.items():
+        setattr(out, k, np.frombuffer(v, dtype=np.int64).copy() if len(v) else np.zeros(0, np.int64))
+    for k, v in fcols.items():
+        setattr(out, k, np.frombuffer(v, dtype=np.float64).copy() if len(v) else np.zeros(0))
+    return out

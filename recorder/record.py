@@ -1,0 +1,428 @@
+"""``python -m recorder`` / ``dbmc record``: record one run to MCAP and stream it to rerun.
+
+    python -m recorder --connect tcp/127.0.0.1:7447 --run demo --out out/demo.mcap
+
+1. Open a Zenoh client session on the router, subscribe to ``dbmc/<run>/**``.
+2. Query the run's config (``ctrl/config``) and its truth (``truth``); write
+   them, and the graph rebuilt from the scenario, to the MCAP file.
+3. Declare the liveliness token ``dbmc/<run>/recorder/alive``: the
+   orchestrator starts the agents only then, so nothing is missed.
+4. Write every message as it arrives; every ``--period`` wall seconds, send the
+   rounds that are complete (or waited ``--max-wait``) to rerun in one batch.
+5. On ``ctrl/stop`` keep going until as many states were written as the agents
+   published (or ``--drain-timeout``; the shortfall is recorded as loss); on
+   SIGINT/SIGTERM stop at once. Either way finish the MCAP (counts metadata,
+   summary) and the .rrd, drop the token, exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from dbmc import keys, wire
+from dbmc.errors import DbmcError
+from dbmc.topology import compile_graph
+from recorder import graph as graph_mod
+from recorder.mcaplog import McapLog
+from recorder.stream import LiveView, RerunStream, Sinks, has_display
+
+#: Samples buffered between Zenoh and this loop; when full, Zenoh pushes back
+#: on the publishers (reliable, blocking congestion control) instead of dropping.
+QUEUE = 1 << 16
+#: Samples taken off the queue at a time (see ``_take``).
+BATCH = 1024
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        default="tcp/127.0.0.1:7447",
+        help="Zenoh router to join (default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--run", default="demo", help="run id to record (default demo)")
+    p.add_argument("--out", type=Path, metavar="RUN.mcap", help="MCAP file (default out/<run>.mcap)")
+    add_rerun_arguments(p)
+    t = p.add_argument_group("timing")
+    t.add_argument(
+        "--config-timeout",
+        type=float,
+        default=15.0,
+        metavar="S",
+        help="wait this long for the router and the run's config (default 15)",
+    )
+    t.add_argument(
+        "--drain-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="after ctrl/stop, wait this long for the last states (default 10)",
+    )
+    t.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="finish after this long without any message (default 0: never)",
+    )
+    t.add_argument(
+        "--period",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="wall seconds between batches sent to rerun (default 0.1)",
+    )
+    t.add_argument(
+        "--max-wait",
+        type=float,
+        default=0.3,
+        metavar="S",
+        help="send an incomplete round to rerun after this long (default 0.3)",
+    )
+
+
+def add_rerun_arguments(p: argparse.ArgumentParser) -> None:
+    r = p.add_argument_group("rerun (default: --spawn with a display, else an .rrd beside the .mcap)")
+    r.add_argument("--rrd", type=Path, metavar="PATH", help="write the rerun stream to this .rrd file")
+    r.add_argument("--spawn", action="store_true", help="open the native rerun viewer")
+    r.add_argument(
+        "--connect-viewer",
+        metavar="URL",
+        help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
+    r.add_argument(
+        "--serve-web", action="store_true", help="serve the web viewer on 127.0.0.1 (--web-port, --grpc-port)"
+    )
+    r.add_argument("--web-port", type=int, default=9090, help="web viewer HTTP port (default 9090)")
+    r.add_argument("--grpc-port", type=int, default=9876, help="rerun gRPC port (default 9876)")
+    r.add_argument("--no-rerun", action="store_true", help="no rerun stream at all, only the MCAP")
+
+
+def sinks_from(args: argparse.Namespace, default_rrd: Path | None) -> Sinks | None:
+    """The rerun sinks the options ask for; the display-dependent default otherwise."""
+    if args.no_rerun:
+        return None
+    s = Sinks(args.rrd, args.spawn, args.connect_viewer, args.serve_web, args.web_port, args.grpc_port)
+    if s.spawn and not has_display():
+        raise DbmcError(
+            "--spawn needs a display (DISPLAY / WAYLAND_DISPLAY is not set); "
+            "use --rrd PATH, --serve-web, or --connect-viewer URL instead"
+        )
+    if not s.any:
+        if has_display():
+            s.spawn = True
+        else:
+            s.rrd = default_rrd
+    return s if s.any else None
+
+
+def open_session(endpoint: str, timeout: float) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                raise DbmcError(
+                    f"cannot reach the Zenoh router at {endpoint} ({exc}); start the run "
+                    f"(dbmc launch) or pass --connect tcp/HOST:PORT"
+                ) from None
+            time.sleep(0.2)
+
+
+def query_json(session: zenoh.Session, key: str, timeout: float) -> list[Any]:
+    out = []
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is not None:
+            try:
+                out.append(json.loads(reply.ok.payload.to_bytes()))
+            except ValueError:
+                continue
+    return out
+
+
+def fetch_config(session: zenoh.Session, run: str, timeout: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for d in query_json(session, keys.ctrl(run, "config"), 1.0):
+            if isinstance(d, dict) and "ids" in d and "gain" in d and "dt" in d:
+                return d
+        time.sleep(0.2)
+    raise DbmcError(
+        f"no config for run {run!r} on {keys.ctrl(run, 'config')} within {timeout:g} s; "
+        f"is the run started (dbmc launch --run-id {run}) and the run id right?"
+    )
+
+
+class Recorder:
+    """One recording: the MCAP log and the live view; ``on_sample`` is the hot path."""
+
+    def __init__(self, run: str, describe: dict[str, Any], log: McapLog, live: LiveView) -> None:
+        self.run, self.describe, self.log, self.live = run, describe, log, live
+        self.ids: list[str] = list(describe["ids"])
+        self.n = len(self.ids)
+        self.rounds = live.rounds
+        self.state_prefix = keys.states(run)[:-1]
+        self.key_index = {keys.state(run, node): i for i, node in enumerate(self.ids)}
+        self.event_prefix = keys.events(run)[:-2]
+        self.truth_key = keys.truth(run)
+        self.stop_key = keys.ctrl(run, "stop")
+        self.errors_key = f"{keys.run_root(run)}/recorder/errors"
+        self.malformed_key = f"{keys.run_root(run)}/recorder/malformed"
+        self.states = 0
+        self.malformed = 0
+        self.stop: dict[str, Any] | None = None
+        self.last_message = time.monotonic()
+
+    def on_sample(self, key: str, payload: bytes, recv_ns: int, now: float) -> None:
+        self.last_message = now
+        if key.startswith(self.state_prefix):
+            self.on_state(key, payload, recv_ns, now)
+            return
+        try:
+            obj = json.loads(payload)
+        except ValueError:
+            self.bad(key, payload, recv_ns, "not JSON")
+            return
+        if key == self.truth_key:
+            try:
+                if not self.live.truths.add(obj):
+                    return
+            except (KeyError, TypeError, ValueError) as exc:
+                self.bad(key, payload, recv_ns, f"bad truth message: {exc}")
+                return
+        elif key == self.stop_key and isinstance(obj, dict):
+            self.stop = obj
+        self.log.message(key, recv_ns, obj)
+        if key.startswith(self.event_prefix) or key == self.stop_key:
+            t = obj.get("t") if isinstance(obj, dict) else None
+            self.live.event(
+                float(t) if isinstance(t, int | float) else None,
+                f"{key.split('/', 2)[-1]}: {json.dumps(obj)}",
+            )
+
+    def on_state(self, key: str, payload: bytes, recv_ns: int, now: float) -> None:
+        try:
+            s = wire.decode(payload)
+        except wire.WireError as exc:
+            self.bad(key, payload, recv_ns, str(exc))
+            return
+        i = s.node
+        if self.key_index.get(key) != i:
+            self.bad(
+                key, payload, recv_ns, f"payload's node index {i} is not node {key.rsplit('/', 1)[-1]!r}"
+            )
+            return
+        ts = self.live.truths.at(s.round)
+        e = None if ts is None else s.x - ts.values[i]
+        self.log.state(key, self.ids[i], i, recv_ns, s.round, s.t, s.x, s.epoch, e)
+        self.rounds.add(i, s.round, s.x, now)
+        self.states += 1
+
+    def bad(self, key: str, payload: bytes, recv_ns: int, why: str) -> None:
+        self.malformed += 1
+        self.log.message(
+            self.malformed_key, recv_ns, {"key": key, "error": why, "payload_hex": payload.hex()}
+        )
+
+    def tick(self, now: float, everything: bool = False) -> None:
+        """Periodic work: a batch of rounds to rerun and to ``recorder/errors``, MCAP flushes."""
+        b = self.live.tick(now, everything)
+        if b is not None:
+            recv_ns = time.time_ns()
+            for j in range(len(b.rounds)):
+                self.log.message(
+                    self.errors_key,
+                    recv_ns,
+                    {
+                        "round": int(b.rounds[j]),
+                        "t": float(b.t[j]),
+                        "v_plus": float(b.v_plus[j]),
+                        "v_minus": float(b.v_minus[j]),
+                        "max_abs": float(b.max_abs[j]),
+                        "nodes": int(b.nodes[j]),
+                    },
+                )
+        self.log.maybe_flush(now)
+
+    def counts(self, reason: str) -> dict[str, Any]:
+        published = None if self.stop is None else self.stop.get("published")
+        received = self.states + self.malformed
+        return {
+            "finished": True,
+            "reason": reason,
+            "published": published,
+            "states": self.states,
+            "malformed": self.malformed,
+            "lost": None if not isinstance(published, int) else max(0, published - received),
+            "late_for_stream": self.rounds.late,
+            **self.live.lag_stats(),
+        }
+
+
+class Signals:
+    """SIGINT and SIGTERM, once installed, only ask the loop to finish."""
+
+    def __init__(self) -> None:
+        self.caught: list[str] = []
+        self._old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on(self, signum: int, _frame: object) -> None:
+        self.caught.append(signal.Signals(signum).name)
+
+    def install(self) -> None:
+        for s in self._old:
+            signal.signal(s, self._on)
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def record(args: argparse.Namespace) -> int:
+    run: str = args.run
+    out: Path = args.out or Path("out") / f"{run}.mcap"
+    sinks = sinks_from(args, out.with_suffix(".rrd"))
+    signals = Signals()
+    session = open_session(args.connect, args.config_timeout)
+    try:
+        return _record(session, run, out, sinks, args, signals)
+    finally:
+        session.close()
+        signals.restore()
+
+
+def _record(
+    session: zenoh.Session,
+    run: str,
+    out: Path,
+    sinks: Sinks | None,
+    args: argparse.Namespace,
+    signals: Signals,
+) -> int:
+    sub = session.declare_subscriber(keys.everything(run), zenoh.handlers.FifoChannel(QUEUE))
+    describe = fetch_config(session, run, args.config_timeout)
+    log = McapLog(out, run)
+    now_ns = time.time_ns()
+    log.message(keys.ctrl(run, "config"), now_ns, describe)
+    edges = None
+    try:
+        topo = compile_graph(graph_mod.from_scenario(describe))
+        msg = graph_mod.to_message(topo)
+        log.message(f"{keys.run_root(run)}/recorder/topology", now_ns, msg)
+        edges = graph_mod.edges_array(msg)
+    except DbmcError as exc:
+        print(f"recorder: no graph in the recording ({exc}); dbmc info will rebuild it", file=sys.stderr)
+    stream = RerunStream(sinks, run, describe, edges) if sinks is not None else None
+    rec = Recorder(run, describe, log, LiveView(describe, stream, args.period, args.max_wait))
+    ok = False
+    token = None
+    try:
+        for obj in query_json(session, keys.truth(run), 2.0):
+            rec.on_sample(keys.truth(run), json.dumps(obj).encode(), time.time_ns(), time.monotonic())
+        log.flush()
+        # From here on a signal finishes the file properly.
+        signals.install()
+        token = session.liveliness().declare_token(keys.recorder_alive(run))
+        if stream is not None:
+            for url in stream.urls:
+                print(f"recorder: web viewer at {url}", file=sys.stderr, flush=True)
+        reason = _loop(sub, rec, args, signals.caught)
+        rec.tick(time.monotonic(), everything=True)
+        rec.live.settle_events()
+        counts = rec.counts(reason)
+        log.finish(counts)
+        ok = True
+    finally:
+        if not ok:
+            log.close()
+        if stream is not None:
+            stream.close(ok)
+            stream.stop_viewer()
+        if token is not None:
+            token.undeclare()
+        sub.undeclare()
+    _report(out, sinks, counts)
+    return 0
+
+
+def _loop(sub: Any, rec: Recorder, args: argparse.Namespace, signalled: list[str]) -> str:
+    """Receive until stopped; returns why."""
+    stop_deadline: float | None = None
+    while True:
+        if not _take(sub, rec):
+            time.sleep(0.002)
+        now = time.monotonic()
+        rec.tick(now)
+        if signalled:
+            deadline = now + 2.0
+            while _take(sub, rec) and time.monotonic() < deadline:
+                continue  # what Zenoh already delivered still goes in the file
+            return signalled[0]
+        if rec.stop is not None:
+            published = rec.stop.get("published")
+            if stop_deadline is None:
+                stop_deadline = now + args.drain_timeout
+            if not isinstance(published, int) or rec.states + rec.malformed >= published:
+                return str(rec.stop.get("reason", "done"))
+            if now >= stop_deadline:
+                return f"{rec.stop.get('reason', 'done')} (drain timeout)"
+        if args.idle_timeout > 0 and now - rec.last_message >= args.idle_timeout:
+            return "idle"
+
+
+def _take(sub: Any, rec: Recorder) -> int:
+    """Handle up to ``BATCH`` queued samples; how many there were.
+
+    Taking them off the queue in a burst, then handling them, wakes a
+    publisher blocked on the full queue once a burst instead of once a
+    message; the samples of a burst share one receive time."""
+    batch = []
+    while len(batch) < BATCH:
+        sample = sub.try_recv()
+        if sample is None:
+            break
+        batch.append(sample)
+    if batch:
+        recv_ns, now = time.time_ns(), time.monotonic()
+        for sample in batch:
+            rec.on_sample(str(sample.key_expr), sample.payload.to_bytes(), recv_ns, now)
+    return len(batch)
+
+
+def _report(out: Path, sinks: Sinks | None, c: dict[str, Any]) -> None:
+    lost = "unknown (no ctrl/stop)" if c["lost"] is None else str(c["lost"])
+    lag = "-" if c["rerun_lag_max_s"] is None else f"{c['rerun_lag_max_s']:.3f} s"
+    print(
+        f"recorder: {c['states']} states (published {c['published']}, lost {lost}, malformed "
+        f"{c['malformed']}) -> {out}; stopped: {c['reason']}; rerun lag max {lag}",
+        file=sys.stderr,
+    )
+    if sinks is not None and sinks.rrd is not None:
+        print(f"recorder: rerun stream -> {sinks.rrd}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m recorder", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return record(args)
+    except DbmcError as exc:
+        print(f"recorder: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("recorder: interrupted before the recording started", file=sys.stderr)
+        return 130

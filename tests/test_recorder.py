@@ -1,0 +1,473 @@
+"""The recorder against real Zenoh: an embedded router on a free loopback
+port, a publisher that serves a reference-simulator run exactly as a
+lockstep swarm publishes it (config and truth queryables, truth, events,
+wire-format states, stop), and the recorder as its own process.
+
+Round trip (MCAP read back with the mcap library equals what was
+published, errors equal the core's), the .rrd's entities (rerun's CLI),
+SIGINT/SIGTERM/SIGKILL, bad input, replay (republished and recorded again:
+same info), the web viewer on loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import Writer
+
+from dbmc import scenario
+from dbmc.simulate import reference
+from dbmc_cli import report
+from dbmc_cli.main import main as cli_main
+from recorder.feed import Feed, Publisher, publish_feed, reference_feed
+from recorder.mcaplog import JsonDecoderFactory
+from recorder.stream import rerun_cli
+
+ENV = {**os.environ, "CI": "true", "RERUN_ANALYTICS": "false"}
+ENV.pop("DISPLAY", None)
+ENV.pop("WAYLAND_DISPLAY", None)
+
+
+# --- fixtures: router, processes, the reference run --------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[tuple[zenoh.Session, str]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    try:
+        yield session, endpoint
+    finally:
+        session.close()
+
+
+class Procs:
+    """Processes a test starts, each in its own group, always reaped."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen[str]] = []
+
+    def start(self, *args: str) -> subprocess.Popen[str]:
+        p = subprocess.Popen(
+            [sys.executable, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+            start_new_session=True,
+        )
+        self.procs.append(p)
+        return p
+
+    def reap(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.communicate(timeout=30)
+
+
+@pytest.fixture
+def procs() -> Iterator[Procs]:
+    ps = Procs()
+    try:
+        yield ps
+    finally:
+        ps.reap()
+
+
+def prepared(n: int = 40, duration: float = 3.0, change: float | None = 2.0) -> scenario.Prepared:
+    data: dict[str, Any] = {
+        "name": "recorder-test",
+        "graph": {"kind": "rgg", "n": n, "seed": 3, "width": 1.0, "height": 1.0, "radius": 0.3},
+        "protocol": {"kind": "ppt", "Ts": 0.25},
+        "run": {"duration": duration, "dt": 0.01},
+    }
+    if change is not None:
+        data["timeline"] = [{"t": change, "sources": ["5"]}]
+    sc = scenario.from_dict(data)
+    return scenario.prepare(sc, scenario.build_graph(sc.graph))
+
+
+def recorder(procs: Procs, endpoint: str, run: str, out: Path, *extra: str) -> subprocess.Popen[str]:
+    return procs.start("-m", "recorder", "--connect", endpoint, "--run", run, "--out", str(out), *extra)
+
+
+def dbmc(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "dbmc_cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV
+    )
+
+
+def finish(p: subprocess.Popen[str], timeout: float = 60) -> str:
+    _, err = p.communicate(timeout=timeout)
+    assert p.returncode == 0, err
+    return err
+
+
+class Background:
+    """``publish_feed`` on a thread, stopped and joined by ``end()``."""
+
+    def __init__(self, pub: Publisher, feed: Feed, round_period: float) -> None:
+        self.cancel = threading.Event()
+        self.thread = threading.Thread(target=publish_feed, args=(pub, feed, round_period, self.cancel))
+        self.thread.start()
+
+    def end(self) -> None:
+        self.cancel.set()
+        self.thread.join(timeout=30)
+        assert not self.thread.is_alive()
+
+
+def states_by_round(path: Path, n: int, rounds: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """x[k, i] from the MCAP via the mcap library's seeking reader; NaN where absent."""
+    x = np.full((rounds + 1, n), np.nan)
+    seen: dict[str, Any] = {"publish_ok": True, "e": [], "encodings": set()}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[JsonDecoderFactory()])
+        for schema, channel, message, d in reader.iter_decoded_messages():
+            assert schema is not None
+            seen["encodings"].add((schema.encoding, channel.message_encoding))
+            if schema.name == "dbmc.State":
+                assert channel.topic.endswith(f"/state/{d['node']}")
+                assert np.isnan(x[d["round"], d["index"]]), "duplicate state"
+                x[d["round"], d["index"]] = d["x"]
+                seen["publish_ok"] &= message.publish_time == round(d["t"] * 1e9)
+                seen["e"].append((d["round"], d["index"], d["x"], d["e"]))
+    return x, seen
+
+
+# --- a recorded run shared by several tests -------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def recorded(router: tuple[zenoh.Session, str], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    session, endpoint = router
+    tmp = tmp_path_factory.mktemp("rec")
+    p = prepared()
+    feed = reference_feed(p, "rt")
+    out, rrd = tmp / "rt.mcap", tmp / "rt.rrd"
+    procs = Procs()
+    pub = Publisher(session, "rt", feed.describe, feed.truths)
+    try:
+        rec = recorder(procs, endpoint, "rt", out, "--rrd", str(rrd))
+        pub.wait_recorder(30)
+        publish_feed(pub, feed)
+        err = finish(rec)
+    finally:
+        pub.close()
+        procs.reap()
+    return {"p": p, "feed": feed, "out": out, "rrd": rrd, "stderr": err, "published": pub.published}
+
+
+def test_round_trip_reproduces_the_published_trajectory(recorded: dict[str, Any]) -> None:
+    p, feed = recorded["p"], recorded["feed"]
+    x, seen = states_by_round(recorded["out"], p.topo.n, p.rounds)
+    np.testing.assert_array_equal(x, feed.x)  # every state, bit for bit
+    assert seen["publish_ok"], "publish time is the sim time"
+    assert seen["encodings"] == {(SchemaEncoding.JSONSchema, MessageEncoding.JSON)}
+    # e = x − x* of the source set in force at that round (re-based at the change).
+    change = feed.truths[1]["round"]
+    for k, i, xv, e in seen["e"]:
+        truth = feed.truths[1] if k >= change else feed.truths[0]
+        assert e == xv - truth["x_star"][i]
+    assert f"published {recorded['published']}, lost 0" in recorded["stderr"]
+
+
+def test_info_matches_the_core_checks(recorded: dict[str, Any]) -> None:
+    r = dbmc("info", str(recorded["out"]), "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    core = report.summary(recorded["p"], reference(recorded["p"]))
+    for key in ("checks", "settle_time", "final_max_abs_error", "segments", "diameter", "e_max0"):
+        assert s[key] == core[key], key
+    assert s["checks_failed"] == 0 and s["checks_passed"] >= 5
+    n, rounds = recorded["p"].topo.n, recorded["p"].rounds
+    assert s["states"] == {
+        "published": n * (rounds + 1),
+        "recorded": n * (rounds + 1),
+        "malformed": 0,
+        "lost": 0,
+        "rounds_recorded": rounds + 1,
+        "missing": 0,
+        "duplicates": 0,
+    }
+    assert s["channels"]["state/*"] == n * (rounds + 1) and s["state_channels"] == n
+    assert s["channels"]["truth"] == 2 and s["channels"]["event/sources"] == 1
+    assert s["channels"]["recorder/errors"] == rounds + 1
+    assert s["recording"]["finished"] and s["recording"]["reason"] == "done"
+    text = dbmc("info", str(recorded["out"]))
+    assert text.returncode == 0 and "finished" in text.stdout and "theorem checks" in text.stdout
+
+
+def test_rrd_holds_the_expected_entities(recorded: dict[str, Any]) -> None:
+    rrd = recorded["rrd"]
+    assert not rrd.with_name(rrd.name + ".part").exists()
+    verify = subprocess.run(
+        [rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120, env=ENV
+    )
+    assert verify.returncode == 0, verify.stderr
+    stats = subprocess.run(
+        [rerun_cli(), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120, env=ENV
+    )
+    assert stats.returncode == 0, stats.stderr
+    for entity in (
+        "/errors/e",
+        "/errors/v_plus",
+        "/errors/v_minus",
+        "/errors/max_abs",
+        "/errors/bound",
+        "/errors/log10/max_abs",
+        "/errors/log10/settle",
+        "/graph/nodes",
+        "/graph/edges",
+        "/graph/sources",
+        "/events",
+        "/recorder/lag",
+        "/viewport",
+    ):
+        assert f"{entity}:" in stats.stdout, entity
+
+
+def test_replay_republished_and_recorded_again_gives_the_same_info(
+    recorded: dict[str, Any], router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
+) -> None:
+    _, endpoint = router
+    again, rrd = tmp_path / "again.mcap", tmp_path / "replay.rrd"
+    rec = recorder(procs, endpoint, "again", again, "--no-rerun")
+    rp = procs.start(
+        "-m",
+        "dbmc_cli",
+        "replay",
+        str(recorded["out"]),
+        "--fast",
+        "--republish",
+        "again",
+        "--connect",
+        endpoint,
+        "--wait-recorder",
+        "30",
+        "--rrd",
+        str(rrd),
+    )
+    finish(rp)
+    finish(rec)
+    a = json.loads(dbmc("info", str(recorded["out"]), "--json").stdout)
+    b = json.loads(dbmc("info", str(again), "--json").stdout)
+    assert b["recording"]["run"] == "again" and b["recording"]["finished"]
+    a.pop("recording"), b.pop("recording")
+    assert a == b
+    x, _ = states_by_round(again, recorded["p"].topo.n, recorded["p"].rounds)
+    np.testing.assert_array_equal(x, recorded["feed"].x)
+    stats = subprocess.run(
+        [rerun_cli(), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120, env=ENV
+    )
+    assert stats.returncode == 0 and "/errors/e:" in stats.stdout
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_finishes_the_file(
+    sig: signal.Signals, router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
+) -> None:
+    session, endpoint = router
+    run = f"sig{int(sig)}"
+    p = prepared(n=20, duration=20.0, change=None)
+    feed = reference_feed(p, run)
+    out = tmp_path / "s.mcap"
+    pub = Publisher(session, run, feed.describe, feed.truths)
+    bg = None
+    try:
+        rec = recorder(procs, endpoint, run, out, "--rrd", str(tmp_path / "s.rrd"))
+        pub.wait_recorder(30)
+        bg = Background(pub, feed, round_period=0.002)
+        time.sleep(1.5)
+        os.killpg(rec.pid, sig)
+        err = finish(rec)
+    finally:
+        if bg is not None:
+            bg.end()
+        pub.close()
+    assert sig.name in err
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()  # the seeking reader needs a finished file
+    assert summary is not None and summary.statistics is not None
+    s = json.loads(dbmc("info", str(out), "--json").stdout)
+    assert s["recording"]["finished"] and s["recording"]["reason"] == sig.name
+    got = s["states"]["recorded"]
+    assert 0 < got < feed.x.size and s["states"]["duplicates"] == 0
+    x, _ = states_by_round(out, p.topo.n, p.rounds)
+    have = ~np.isnan(x)
+    np.testing.assert_array_equal(x[have], feed.x[have])
+    assert (tmp_path / "s.rrd").exists()
+
+
+def test_sigkill_leaves_a_file_readable_to_its_last_chunk(
+    router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
+) -> None:
+    session, endpoint = router
+    p = prepared(n=30, duration=30.0, change=None)
+    feed = reference_feed(p, "kill")
+    out = tmp_path / "k.mcap"
+    pub = Publisher(session, "kill", feed.describe, feed.truths)
+    bg = None
+    try:
+        rec = recorder(procs, endpoint, "kill", out, "--no-rerun")
+        pub.wait_recorder(30)
+        bg = Background(pub, feed, round_period=0.001)
+        deadline = time.monotonic() + 60
+        while out.stat().st_size < 150_000:  # several chunks on the disk
+            assert time.monotonic() < deadline and rec.poll() is None
+            time.sleep(0.05)
+        os.killpg(rec.pid, signal.SIGKILL)
+        rec.communicate(timeout=30)
+    finally:
+        if bg is not None:
+            bg.end()
+        pub.close()
+    read = 0
+    with open(out, "rb") as f, pytest.raises(EndOfFile):
+        reader = NonSeekingReader(f, decoder_factories=[JsonDecoderFactory()])
+        for _, _, _, d in reader.iter_decoded_messages(log_time_order=False):
+            if "x" in d and "round" in d:
+                assert d["x"] == feed.x[d["round"], d["index"]]
+                read += 1
+    assert read > 1000
+    r = dbmc("info", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "NOT FINISHED" in r.stdout and "Traceback" not in r.stderr
+    s = json.loads(dbmc("info", str(out), "--json").stdout)
+    assert not s["recording"]["finished"] and s["states"]["recorded"] == read
+
+
+def test_bad_files_get_a_clear_error(
+    recorded: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    whole = recorded["out"].read_bytes()
+    (tmp_path / "text.mcap").write_text("hello, not a recording\n")
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "stub.mcap").write_bytes(whole[:20])
+    with open(tmp_path / "foreign.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", SchemaEncoding.JSONSchema, b'{"type":"object"}')
+        cid = w.register_channel("/imu", MessageEncoding.JSON, sid)
+        w.add_message(cid, 1, b"{}", 1)
+        w.finish()
+    cases = {
+        "missing.mcap": "no such file",
+        "text.mcap": "not an MCAP file",
+        "empty.mcap": "empty",
+        "stub.mcap": "before anything of a recording could be read",
+        "foreign.mcap": "not a DBMC recording",
+    }
+    for name, words in cases.items():
+        for cmd in ("info", "replay", "view"):
+            extra = ["--serve-web"] if cmd == "view" else ["--no-rerun"] if cmd == "replay" else []
+            # In process: an uncaught exception (a traceback) would fail the test right here.
+            assert cli_main([cmd, str(tmp_path / name), *extra]) == 2, (cmd, name)
+            err = capsys.readouterr().err
+            assert f"dbmc {cmd}: error:" in err and words in err, (cmd, name, err)
+    # Truncated in the middle: read up to the damage, reported as not finished.
+    (tmp_path / "half.mcap").write_bytes(whole[: len(whole) // 2])
+    r = dbmc("info", str(tmp_path / "half.mcap"), "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert not s["recording"]["finished"] and "ends early" in s["recording"]["problem"]
+    assert 0 < s["states"]["recorded"] < recorded["feed"].x.size
+
+
+def test_malformed_messages_are_kept_and_counted(
+    router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
+) -> None:
+    session, endpoint = router
+    p = prepared(n=10, duration=0.5, change=None)
+    feed = reference_feed(p, "bad")
+    out = tmp_path / "b.mcap"
+    pub = Publisher(session, "bad", feed.describe, feed.truths)
+    try:
+        rec = recorder(procs, endpoint, "bad", out, "--no-rerun")
+        pub.wait_recorder(30)
+        session.put("dbmc/bad/state/3", b"garbage")
+        session.put("dbmc/bad/event/sources", b"{not json")
+        publish_feed(pub, feed)
+        finish(rec)
+    finally:
+        pub.close()
+    s = json.loads(dbmc("info", str(out), "--json").stdout)
+    assert s["channels"]["recorder/malformed"] == 2
+    assert s["states"]["recorded"] == feed.x.size and s["states"]["lost"] == 0
+
+
+def test_serve_web_on_loopback(recorded: dict[str, Any], procs: Procs) -> None:
+    web, grpc = free_port(), free_port()
+    rp = procs.start(
+        "-m",
+        "dbmc_cli",
+        "replay",
+        str(recorded["out"]),
+        "--fast",
+        "--serve-web",
+        "--web-port",
+        str(web),
+        "--grpc-port",
+        str(grpc),
+        "--keep-serving",
+    )
+    assert rp.stderr is not None
+    deadline = time.monotonic() + 60
+    lines = []
+    while not any("serving until Ctrl-C" in line for line in lines):
+        assert time.monotonic() < deadline and rp.poll() is None, lines
+        lines.append(rp.stderr.readline())
+    assert any(f"http://127.0.0.1:{web}/" in line for line in lines)
+    with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as resp:
+        assert resp.status == 200
+    os.killpg(rp.pid, signal.SIGINT)
+    rp.communicate(timeout=30)
+
+
+def test_user_mistakes_get_clear_errors(router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
+    _, endpoint = router
+    r = dbmc("record", "--spawn", "--connect", endpoint, "--run", "x", "--out", str(tmp_path / "x.mcap"))
+    assert r.returncode == 2 and "needs a display" in r.stderr and "Traceback" not in r.stderr
+    r = dbmc(
+        "record",
+        "--connect",
+        endpoint,
+        "--run",
+        "nobody",
+        "--out",
+        str(tmp_path / "n.mcap"),
+        "--config-timeout",
+        "1",
+    )
+    assert r.returncode == 2 and "no config for run 'nobody'" in r.stderr
+    assert not (tmp_path / "n.mcap").exists()
+    r = dbmc("view", str(tmp_path / "x.rrd"))
+    assert r.returncode == 2 and "no such file" in r.stderr

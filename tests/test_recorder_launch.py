@@ -1,0 +1,111 @@
+"""The recorder end to end through ``dbmc launch`` (which spawns it): the
+recorded trajectory is the reference simulator's, bit for bit (lockstep
+swarm), its errors and checks are the core's, and on the 500-node paper
+graph every state the agents published is in the file."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from dbmc import scenario
+from dbmc.simulate import reference
+from dbmc_cli import report
+from recorder.feed import reference_feed
+from recorder.mcaplog import JsonDecoderFactory
+from recorder.stream import rerun_cli
+
+ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+ENV.update(CI="true", RERUN_ANALYTICS="false")
+
+SCENARIO = """
+name = "launch-recorder"
+sources = ["1"]
+[graph]
+kind = "rgg"
+n = 30
+width = 1.0
+height = 1.0
+radius = 0.35
+seed = 2
+[protocol]
+kind = "ppt"
+Ts = 0.2
+[run]
+duration = 2.0
+dt = 0.01
+procs = 2
+[[timeline]]
+t = 1.2
+sources = ["7"]
+"""
+
+
+def dbmc(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "dbmc_cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV
+    )
+
+
+def recorded_states(path: Path, n: int, rounds: int) -> np.ndarray:
+    x = np.full((rounds + 1, n), np.nan)
+    with open(path, "rb") as f:
+        for schema, _, _, d in make_reader(
+            f, decoder_factories=[JsonDecoderFactory()]
+        ).iter_decoded_messages():
+            if schema is not None and schema.name == "dbmc.State":
+                assert np.isnan(x[d["round"], d["index"]]), "duplicate state"
+                x[d["round"], d["index"]] = d["x"]
+    return x
+
+
+def test_launch_records_the_reference_trajectory(tmp_path: Path) -> None:
+    scen = tmp_path / "s.toml"
+    scen.write_text(SCENARIO)
+    out, rrd = tmp_path / "run.mcap", tmp_path / "run.rrd"
+    r = dbmc("launch", str(scen), "--run-id", "lrt", "--record", str(out), "--rrd", str(rrd), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    sc = scenario.from_dict(tomllib.loads(SCENARIO))
+    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    x = recorded_states(out, p.topo.n, p.rounds)
+    np.testing.assert_array_equal(x, reference_feed(p, "lrt").x)  # every state, every round
+    s = json.loads(dbmc("info", str(out), "--json").stdout)
+    core = report.summary(p, reference(p))
+    for key in ("checks", "settle_time", "final_max_abs_error", "segments"):
+        assert s[key] == core[key], key
+    assert s["states"]["lost"] == 0 and s["states"]["missing"] == 0
+    assert s["recording"]["finished"]
+    verify = subprocess.run(
+        [rerun_cli(), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120, env=ENV
+    )
+    assert verify.returncode == 0 and "/errors/e:" in verify.stdout and "/graph/nodes:" in verify.stdout
+
+
+def test_launch_500_nodes_nothing_lost(tmp_path: Path) -> None:
+    out = tmp_path / "paper.mcap"
+    r = dbmc(
+        "launch",
+        "--duration",
+        "0.3",
+        "--run-id",
+        "l500",
+        "--record",
+        str(out),
+        "--no-progress",
+        "--procs",
+        "2",
+    )
+    assert r.returncode == 0, r.stderr
+    s = json.loads(dbmc("info", str(out), "--json").stdout)
+    st = s["states"]
+    assert s["n"] == 500
+    assert st["published"] == st["recorded"] == 500 * 31
+    assert st["lost"] == 0 and st["missing"] == 0 and st["duplicates"] == 0
+    assert s["recording"]["finished"] and s["recording"]["reason"] == "done"

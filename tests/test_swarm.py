@@ -1,0 +1,320 @@
+"""Swarms of real agent-host processes over real Zenoh on loopback: what they
+publish equals the reference simulator, under delays, jitter, loss, source
+changes, foreign traffic and a second swarm on the same router.
+
+The helpers at the top are shared with ``test_swarm_faults.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from agent import net
+from dbmc import keys, wire
+from dbmc.scenario import Prepared
+from dbmc.simulate import Result, reference
+from dbmc_cli import scenario_args
+from dbmc_cli.main import build_parser
+
+LAUNCH = [sys.executable, "-m", "dbmc_cli", "launch", "--no-record", "--no-progress"]
+
+RGG = """
+name = "{name}"
+seed = 5
+sources = ["1"]
+[graph]
+kind = "rgg"
+n = {n}
+width = 2.0
+height = 1.0
+radius = 0.25
+seed = 2
+[protocol]
+{protocol}
+[initial]
+{initial}
+[links]
+{links}
+[run]
+duration = {duration}
+dt = 0.01
+{timeline}
+"""
+
+LINE = """
+name = "{name}"
+seed = 3
+sources = ["1"]
+[graph]
+kind = "line"
+n = {n}
+[protocol]
+{protocol}
+[links]
+{links}
+[run]
+duration = {duration}
+dt = {dt}
+{timeline}
+"""
+
+PROTOCOLS = {
+    "nominal": ('kind = "nominal"\neta = 5.0', 'kind = "uniform"\nlow = 0.0\nhigh = 10.0'),
+    "ppt": ('kind = "ppt"\nTs = 0.5', 'kind = "overestimate"'),
+    "pt": ('kind = "pt"\nTbar = 1.5\nh = 2\ngamma = 1.0', 'kind = "overestimate"'),
+}
+SOURCE_CHANGE = '[[timeline]]\nt = 1.2\nsources = ["7"]'
+
+
+# -- helpers (also used by test_swarm_faults.py) ------------------------------
+def write(path: Path, template: str, **fields: Any) -> Path:
+    path.write_text(template.format(**fields))
+    return path
+
+
+def prepared(path: Path, *flags: str) -> Prepared:
+    return scenario_args.load(build_parser().parse_args(["simulate", str(path), *flags]))
+
+
+def reference_of(path: Path, *flags: str) -> Result:
+    return reference(prepared(path, *flags))
+
+
+def start(procs: list[subprocess.Popen[bytes]], *args: str) -> subprocess.Popen[bytes]:
+    """``dbmc launch ARGS`` in a session of its own, owned by the reaper."""
+    proc = subprocess.Popen(
+        [*LAUNCH, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
+    )
+    procs.append(proc)
+    return proc
+
+
+def finish(proc: subprocess.Popen[bytes], timeout: float = 240.0) -> tuple[int, str, str]:
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out.decode(), err.decode()
+
+
+def launch_json(procs: list[subprocess.Popen[bytes]], *args: str) -> dict[str, Any]:
+    """Run ``dbmc launch --json ARGS`` to its end and return its document."""
+    code, out, err = finish(start(procs, "--json", *args))
+    assert out, f"dbmc launch exited {code} without a report: {err}"
+    doc = json.loads(out)
+    assert doc["reason"] == "done", doc["error"] or err
+    return doc
+
+
+def assert_same_trajectory(npz: Path, ref: Result) -> None:
+    """What the swarm published equals the reference simulator's run."""
+    got = np.load(npz)
+    assert np.array_equal(got["rec_rounds"], ref.rec_rounds)
+    assert np.max(np.abs(got["rec_x"] - ref.rec_x)) <= 1e-12
+    assert np.max(np.abs(got["max_e"] - ref.max_e)) <= 1e-12
+    assert np.max(np.abs(got["min_e"] - ref.min_e)) <= 1e-12
+
+
+def total(doc: dict[str, Any], field: str) -> int:
+    return sum(int(h[field]) for h in doc["hosts"].values())
+
+
+def dropped(doc: dict[str, Any], reason: str) -> int:
+    return sum(int(h["dropped"].get(reason, 0)) for h in doc["hosts"].values())
+
+
+# -- lockstep equals the reference ---------------------------------------------
+@pytest.mark.parametrize("protocol", sorted(PROTOCOLS))
+def test_lockstep_swarm_publishes_the_reference_trajectory(
+    protocol: str, tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    gain, initial = PROTOCOLS[protocol]
+    sc = write(
+        tmp_path / f"{protocol}.toml",
+        RGG,
+        name=protocol,
+        n=120,
+        protocol=gain,
+        initial=initial,
+        links="delay = 1\njitter = 2",
+        duration=2.5,
+        timeline=SOURCE_CHANGE,
+    )
+    doc = launch_json(swarm_procs, str(sc), "--procs", "3", "--out", str(tmp_path / "swarm.npz"))
+    assert_same_trajectory(tmp_path / "swarm.npz", reference_of(sc))
+    assert len(doc["hosts"]) == 3
+    assert all(h["rounds"] == 250 for h in doc["hosts"].values())
+    assert total(doc, "sent") == 120 * 251
+    assert doc["summary"]["segments"][1]["sources"] == ["7"]
+
+
+def test_one_agent_per_host_publishes_the_reference_trajectory(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    sc = write(
+        tmp_path / "k1.toml",
+        LINE,
+        name="k1",
+        n=6,
+        protocol='kind = "ppt"\nTs = 0.3',
+        links="delay = 1\njitter = 1\nloss = 0.2\n"
+        'overrides = [{from = "2", to = "3", delay = 4, both = false}]',
+        duration=2.0,
+        dt=0.01,
+        timeline='[[timeline]]\nt = 1.0\nsources = ["6"]',
+    )
+    doc = launch_json(swarm_procs, str(sc), "--procs", "6", "--out", str(tmp_path / "swarm.npz"))
+    assert_same_trajectory(tmp_path / "swarm.npz", reference_of(sc))
+    assert sorted(h["agents"] for h in doc["hosts"].values()) == [1] * 6
+
+
+def test_lossy_links_still_converge_and_match_the_reference(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    sc = write(
+        tmp_path / "loss.toml",
+        LINE,
+        name="loss",
+        n=8,
+        protocol='kind = "nominal"\neta = 5.0',
+        links="loss = 0.2",
+        duration=8.0,
+        dt=0.01,
+        timeline="",
+    )
+    doc = launch_json(swarm_procs, str(sc), "--procs", "2", "--out", str(tmp_path / "swarm.npz"))
+    ref = reference_of(sc)
+    assert_same_trajectory(tmp_path / "swarm.npz", ref)
+    assert doc["summary"]["final_max_abs_error"] < 1e-6
+    # The draws did drop messages: with loss the trajectory differs from a loss-free run.
+    clean = reference_of(sc, "--loss", "0")
+    assert np.max(np.abs(clean.rec_x - ref.rec_x)) > 1e-9
+
+
+def test_realtime_swarm_converges_within_the_ppt_band(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    sc = write(
+        tmp_path / "rt.toml",
+        LINE,
+        name="rt",
+        n=6,
+        protocol='kind = "ppt"\nTs = 0.5',
+        links="delay = 1",
+        duration=6.0,
+        dt=0.05,
+        timeline="",
+    )
+    doc = launch_json(swarm_procs, str(sc), "--clock", "realtime", "--speed", "2", "--procs", "2")
+    s = doc["summary"]
+    assert s["final_max_abs_error"] <= s["band"]
+    for h in doc["hosts"].values():
+        assert isinstance(h["missed_ticks"], int) and h["missed_ticks"] >= 0
+        assert h["rounds"] == 120
+
+
+# -- one router, several runs, foreign traffic -----------------------------------
+def test_two_swarms_on_one_router_never_see_each_other(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]], swarm_router: str
+) -> None:
+    gain, initial = PROTOCOLS["ppt"]
+    sc = write(
+        tmp_path / "iso.toml",
+        RGG,
+        name="iso",
+        n=60,
+        protocol=gain,
+        initial=initial,
+        links="delay = 0",
+        duration=2.0,
+        timeline="",
+    )
+    runs = {"iso-a": "1", "iso-b": "2"}
+    procs = {
+        run: start(
+            swarm_procs,
+            str(sc),
+            "--json",
+            "--connect",
+            swarm_router,
+            "--run-id",
+            run,
+            "--seed",
+            seed,
+            "--procs",
+            "2",
+            "--out",
+            str(tmp_path / f"{run}.npz"),
+        )
+        for run, seed in runs.items()
+    }
+    for run, proc in procs.items():
+        _, out, err = finish(proc)
+        doc = json.loads(out)
+        assert doc["reason"] == "done", err
+        assert_same_trajectory(tmp_path / f"{run}.npz", reference_of(sc, "--seed", runs[run]))
+        assert doc["collector"]["dropped"] == {}
+        for h in doc["hosts"].values():
+            assert h["received"] <= 60 * 201  # only its own run's states
+    a, b = (np.load(tmp_path / f"{run}.npz")["rec_x"] for run in runs)
+    assert np.max(np.abs(a - b)) > 1e-3  # the two runs really differ
+
+
+def inject(session: zenoh.Session, run: str, ids: tuple[str, ...]) -> None:
+    """On every node's key: garbage, NaN, a node index that disagrees with the
+    key, a round far out of sequence; and a well-formed state from a node that
+    does not exist."""
+    for index, node in enumerate(ids):
+        key = keys.state(run, node)
+        session.put(key, b"not a state message")
+        session.put(key, wire.encode(wire.State(index, 3, 0.03, math.nan)))
+        session.put(key, wire.encode(wire.State(index + 1, 3, 0.03, 1.0)))
+        session.put(key, wire.encode(wire.State(index, 10**6, 1e4, 1.0)))
+    session.put(keys.state(run, "ghost"), wire.encode(wire.State(0, 3, 0.03, 1.0)))
+
+
+def test_malformed_and_foreign_messages_are_dropped_and_counted(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]], swarm_router: str
+) -> None:
+    gain, initial = PROTOCOLS["ppt"]
+    sc = write(
+        tmp_path / "inj.toml",
+        RGG,
+        name="inj",
+        n=80,
+        protocol=gain,
+        initial=initial,
+        links="delay = 1",
+        duration=3.0,
+        timeline=SOURCE_CHANGE,
+    )
+    ids = prepared(sc).topo.ids
+    npz = tmp_path / "swarm.npz"
+    args = ["--json", "--connect", swarm_router, "--run-id", "inj", "--procs", "2", "--out", str(npz)]
+    proc = start(swarm_procs, str(sc), *args)
+    with zenoh.open(net.config("client", connect=swarm_router)) as session:
+        deadline = time.monotonic() + 60
+        while len(list(session.liveliness().get(keys.alive_all("inj"), timeout=1.0))) < len(ids):
+            assert proc.poll() is None and time.monotonic() < deadline, "the swarm never came up"
+            time.sleep(0.1)
+        injected = 0
+        while proc.poll() is None:
+            inject(session, "inj", ids)
+            injected += 1
+            time.sleep(0.05)
+    _, out, err = finish(proc)
+    doc = json.loads(out)
+    assert doc["reason"] == "done", err
+    assert injected > 0
+    assert_same_trajectory(npz, reference_of(sc))
+    for reason in ("malformed", "non_finite", "index_mismatch", "out_of_sequence"):
+        assert dropped(doc, reason) >= 1, reason
+    c = doc["collector"]["dropped"]
+    assert c["unknown_key"] >= 1 and c["malformed"] >= 1 and c["non_finite"] >= 1

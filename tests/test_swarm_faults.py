@@ -1,0 +1,172 @@
+"""Swarm failures: agents that never come up, a host that dies, Ctrl-C and
+SIGTERM (no process left behind, checked by PID), and docker-compose.yml
+commands that the real parsers accept."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+import yaml
+
+from agent import host as agent_host
+from dbmc_cli.main import build_parser
+from recorder import record as recorder_record
+from tests.test_swarm import LINE, finish, start, write
+
+ROOT = Path(__file__).resolve().parent.parent
+
+#: A run far longer than any test waits: it ends by the fault under test.
+ENDLESS = {
+    "name": "endless",
+    "n": 8,
+    "protocol": 'kind = "ppt"\nTs = 0.5',
+    "links": "delay = 1",
+    "duration": 2000.0,
+    "dt": 0.01,
+    "timeline": "",
+}
+
+
+def hosts_of(proc: subprocess.Popen[bytes], count: int, timeout: float = 60.0) -> list[psutil.Process]:
+    """The agent-host children of a launch, once ``count`` of them run."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "dbmc launch ended early"
+        kids = [
+            c for c in psutil.Process(proc.pid).children(recursive=True) if "agent" in " ".join(c.cmdline())
+        ]
+        if len(kids) == count:
+            return kids
+        time.sleep(0.1)
+    raise AssertionError(f"{count} agent hosts never started")
+
+
+def wait_gone(pids: list[int], timeout: float = 15.0) -> list[int]:
+    """PIDs still alive (not zombies) after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = []
+        for pid in pids:
+            try:
+                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                    alive.append(pid)
+            except psutil.NoSuchProcess:
+                pass
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.1)
+
+
+def test_startup_timeout_names_the_missing_agents(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]], swarm_router: str
+) -> None:
+    sc = write(tmp_path / "s.toml", LINE, **{**ENDLESS, "duration": 1.0})
+    proc = start(
+        swarm_procs,
+        str(sc),
+        "--connect",
+        swarm_router,
+        "--run-id",
+        "late",
+        "--procs",
+        "2",
+        "--external-hosts",
+        "--startup-timeout",
+        "4",
+    )
+    # Only h0 comes up: h1's agents (nodes 5..8 of the line) never declare their tokens.
+    h0 = subprocess.Popen(
+        [sys.executable, "-m", "agent", "--connect", swarm_router, "--run", "late", "--host", "h0"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    swarm_procs.append(h0)
+    code, _, err = finish(proc, timeout=60)
+    assert code == 1
+    assert "4 of 8 agents did not come up within 4 s" in err
+    assert "host h1: 4 agent(s): 5, 6, 7, 8" in err
+    assert "host h0" not in err
+    h0.wait(timeout=30)  # it leaves with the orchestrator, on its own
+
+
+def test_a_killed_host_is_reported_by_name(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    sc = write(tmp_path / "s.toml", LINE, **ENDLESS)
+    proc = start(swarm_procs, str(sc), "--procs", "2")
+    kids = hosts_of(proc, 2)
+    time.sleep(1.0)  # well into the run
+    victim = next(k for k in kids if "h1" in k.cmdline())
+    victim.send_signal(signal.SIGKILL)
+    code, _, err = finish(proc, timeout=60)
+    assert code == 1
+    assert "agent host h1 (4 agents 5..8) was killed by SIGKILL during the run" in err
+    assert "last lines of its stderr" in err
+    assert wait_gone([k.pid for k in kids]) == []
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_stops_every_process(
+    signum: signal.Signals, tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    sc = write(tmp_path / "s.toml", LINE, **ENDLESS)
+    proc = start(swarm_procs, str(sc), "--procs", "3")
+    kids = hosts_of(proc, 3)
+    time.sleep(1.0)
+    pids = [proc.pid, *(k.pid for k in kids)]
+    proc.send_signal(signum)
+    code, _, err = finish(proc, timeout=60)
+    assert code == 130
+    assert "interrupted" in err
+    assert wait_gone(pids) == []
+
+
+def parse_with(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    try:
+        return parser.parse_args(argv)
+    except SystemExit:
+        raise AssertionError(f"docker-compose.yml: command not accepted: {argv}") from None
+
+
+def test_docker_compose_commands_use_real_flags() -> None:
+    doc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    services = doc["services"]
+    router = services["router"]
+    assert router["image"].startswith("eclipse/zenoh")
+    endpoint = "tcp/router:7447"
+
+    launch = services["orchestrator"]["command"]
+    assert launch[:2] == ["dbmc", "launch"]
+    args = parse_with(build_parser(), launch[1:])
+    assert args.connect == endpoint and args.external_hosts and args.external_recorder
+
+    agents = {name: svc for name, svc in services.items() if name.startswith("agent")}
+    assert len(agents) == args.procs
+    host_parser = argparse.ArgumentParser()
+    agent_host.add_arguments(host_parser)
+    hosts = []
+    for svc in agents.values():
+        cmd = svc["command"]
+        assert cmd[:3] == ["python", "-m", "agent"]
+        h = parse_with(host_parser, cmd[3:])
+        assert h.connect == endpoint and h.run == args.run_id
+        hosts.append(h.host)
+    assert sorted(hosts) == [f"h{i}" for i in range(args.procs)]
+
+    rec_parser = argparse.ArgumentParser()
+    recorder_record.add_arguments(rec_parser)
+    cmd = services["recorder"]["command"]
+    assert cmd[:3] == ["python", "-m", "recorder"]
+    rec = parse_with(rec_parser, cmd[3:])
+    assert rec.connect == endpoint and rec.run == args.run_id
+    for name, svc in services.items():
+        if name != "router":
+            assert "router" in svc.get("depends_on", []), name
