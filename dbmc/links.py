@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -47,15 +48,15 @@ class Links:
     keys: np.ndarray  # (slots,) uint64, stable per directed link
     seed: int
 
-    @property
+    @cached_property
     def d_min(self) -> int:
         return int(self.delay.min()) if len(self.delay) else 0
 
-    @property
+    @cached_property
     def d_max(self) -> int:
         return int((self.delay + self.jitter).max()) if len(self.delay) else 0
 
-    @property
+    @cached_property
     def ideal(self) -> bool:
         return self.d_max == 0 and not self.loss.any()
 

@@ -399,7 +399,9 @@ class Swarm:
             self.pub_truth.put(json.dumps(msg))
         lead = REALTIME_LEAD_S if self.p.scenario.run.clock == "realtime" else 0.0
         self.t0 = time.time() + lead
-        self.pub_start.put(json.dumps(start_message(self.p, self.t0)))
+        start = start_message(self.p, self.t0)
+        self.session.put(keys.ctrl(self.run_id, "epochs"), json.dumps(start["schedule"]))
+        self.pub_start.put(json.dumps(start))
         self._t_start = time.monotonic()
         self.session.put(keys.ctrl(self.run_id, "sources"), json.dumps(self._sources_msg(0)))
 
