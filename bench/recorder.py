@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,10 +29,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-import zenoh
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
+from agent import net
 from dbmc import keys, scenario
 from recorder import info, reader
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
@@ -44,12 +43,6 @@ from recorder.stream import LiveView
 ROUNDS = 400  # 500 nodes x 401 rounds = 200,500 state messages
 REPEAT = 3
 SWARM_ROUNDS = 100
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def payloads(feed: Feed) -> list[tuple[int, bytes, int]]:
@@ -113,15 +106,10 @@ def in_process(feed: Feed, path: Path) -> float:
 
 
 def recorder_run(feed: Feed, run: str, tmp: Path, rerun: bool) -> dict[str, Any]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
     out = tmp / f"{run}.mcap"
     extra = ["--rrd", str(tmp / f"{run}.rrd")] if rerun else ["--no-rerun"]
     env = {**os.environ, "CI": "true", "RERUN_ANALYTICS": "false"}
-    session = zenoh.open(conf)
+    session, endpoint = net.open_router()
     proc = subprocess.Popen(
         [sys.executable, "-m", "recorder", "--connect", endpoint, "--run", run, "--out", str(out), *extra],
         env=env,

@@ -27,6 +27,7 @@ from typing import Any
 
 import zenoh
 
+from agent import net
 from dbmc import keys, wire
 from dbmc.errors import DbmcError
 from dbmc.topology import compile_graph
@@ -125,21 +126,8 @@ def sinks_from(args: argparse.Namespace, default_rrd: Path | None) -> Sinks | No
 
 
 def open_session(endpoint: str, timeout: float) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return zenoh.open(conf)
-        except zenoh.ZError as exc:
-            if time.monotonic() >= deadline:
-                raise DbmcError(
-                    f"cannot reach the Zenoh router at {endpoint} ({exc}); start the run "
-                    f"(dbmc launch) or pass --connect tcp/HOST:PORT"
-                ) from None
-            time.sleep(0.2)
+    """A client session on the run's router (the agents' helper, retrying)."""
+    return net.open_client(endpoint, timeout)
 
 
 def query_json(session: zenoh.Session, key: str, timeout: float) -> list[Any]:

@@ -5,27 +5,13 @@ that names the problem, no traceback)."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dbmc_cli.main import main
-
-
-def dbmc(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "CI": "true"}
-    return subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
-        env=env,
-    )
+from tests.helpers import dbmc
 
 
 def test_simulate_writes_documented_npz_and_png(tmp_path: Path) -> None:

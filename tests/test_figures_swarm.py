@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.helpers import dbmc
 
 #: scenario -> overrides that shorten it but keep its theorem's bound in reach.
 CASES = {
@@ -34,16 +34,6 @@ SAME = [
     "checks",
     "checks_failed",
 ]
-
-
-def dbmc(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**os.environ, "CI": "true"},
-    )
 
 
 @pytest.mark.parametrize("name", list(CASES))

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -32,6 +31,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
+from agent import net
 from dbmc import scenario
 from dbmc.simulate import reference
 from dbmc_cli import report
@@ -39,6 +39,7 @@ from dbmc_cli.main import main as cli_main
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
 from recorder.mcaplog import JsonDecoderFactory
 from recorder.stream import rerun_cli
+from tests.helpers import dbmc
 
 ENV = {**os.environ, "CI": "true", "RERUN_ANALYTICS": "false"}
 ENV.pop("DISPLAY", None)
@@ -48,20 +49,9 @@ ENV.pop("WAYLAND_DISPLAY", None)
 # --- fixtures: router, processes, the reference run --------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def router() -> Iterator[tuple[zenoh.Session, str]]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
+    session, endpoint = net.open_router()
     try:
         yield session, endpoint
     finally:
@@ -117,12 +107,6 @@ def prepared(n: int = 40, duration: float = 3.0, change: float | None = 2.0) -> 
 
 def recorder(procs: Procs, endpoint: str, run: str, out: Path, *extra: str) -> subprocess.Popen[str]:
     return procs.start("-m", "recorder", "--connect", endpoint, "--run", run, "--out", str(out), *extra)
-
-
-def dbmc(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV
-    )
 
 
 def finish(p: subprocess.Popen[str], timeout: float = 60) -> str:
@@ -425,7 +409,7 @@ def test_malformed_messages_are_kept_and_counted(
 
 
 def test_serve_web_on_loopback(recorded: dict[str, Any], procs: Procs) -> None:
-    web, grpc = free_port(), free_port()
+    web, grpc = net.free_port(), net.free_port()
     rp = procs.start(
         "-m",
         "dbmc_cli",

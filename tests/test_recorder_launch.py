@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import tomllib
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from dbmc_cli import report
 from recorder.feed import reference_feed
 from recorder.mcaplog import JsonDecoderFactory
 from recorder.stream import rerun_cli
+from tests.helpers import dbmc
 
 ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
 ENV.update(CI="true", RERUN_ANALYTICS="false")
@@ -46,12 +46,6 @@ procs = 2
 t = 1.2
 sources = ["7"]
 """
-
-
-def dbmc(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV
-    )
 
 
 def recorded_states(path: Path, n: int, rounds: int) -> np.ndarray:

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +11,7 @@ import pytest
 from dbmc import scenario
 from dbmc_cli import scenario_args
 from dbmc_cli.figures import SCENARIOS
+from tests.helpers import dbmc
 
 FILES = sorted(SCENARIOS.glob("*.toml"))
 
@@ -42,16 +40,6 @@ def test_rgg_d22_is_in_the_papers_diameter_range() -> None:
     path = SCENARIOS / "ppt-rgg-d22.toml"
     sc = scenario.from_dict(scenario.parse_toml(path.read_text(), str(path)))
     assert 20 <= scenario.prepare(sc, scenario_args.graph_of(sc, None)).truth.diameter <= 23
-
-
-def dbmc(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**os.environ, "CI": "true"},
-    )
 
 
 def test_figures_writes_a_png_per_scenario_and_the_report(tmp_path: Path) -> None:
