@@ -366,16 +366,16 @@ def initial_states(sc: Scenario, topo: Topology, truth: Truth) -> np.ndarray:
     return x
 
 
-def compile_scenario(sc: Scenario, g: nx.Graph) -> Topology:
-    """Check the graph against the scenario's sources and timeline, compile it."""
-    graphs.check_sources(g, sc.sources)
+def event_sources(sc: Scenario, g: nx.Graph) -> list[tuple[str, ...] | None]:
+    """Each timeline event's source set checked against the graph (in graph
+    order), or None for an event that leaves the sources alone."""
+    out: list[tuple[str, ...] | None] = []
     for i, e in enumerate(sc.timeline):
-        if e.sources is not None:
-            try:
-                graphs.check_sources(g, e.sources)
-            except DbmcError as exc:
-                raise DbmcError(f"scenario timeline[{i}] (t = {e.t}): {exc}") from None
-    return compile_graph(g)
+        try:
+            out.append(None if e.sources is None else graphs.check_sources(g, e.sources))
+        except DbmcError as exc:
+            raise DbmcError(f"scenario timeline[{i}] (t = {e.t}): {exc}") from None
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -399,12 +399,13 @@ def prepare(sc: Scenario, g: nx.Graph) -> Prepared:
     from dbmc import truth as truth_mod
     from dbmc.simulate import Event, event_round, n_rounds
 
-    topo = compile_scenario(sc, g)
-    tr = truth_mod.compute(topo, graphs.check_sources(g, sc.sources))
+    sources = graphs.check_sources(g, sc.sources)
+    timeline = sorted(zip(sc.timeline, event_sources(sc, g), strict=True), key=lambda pair: pair[0].t)
+    topo = compile_graph(g)
+    tr = truth_mod.compute(topo, sources)
     dt = sc.run.dt
     events = [Event(0, None, True)] if sc.perturbation.active else []
-    for e in sorted(sc.timeline, key=lambda e: e.t):
-        srcs = graphs.check_sources(g, e.sources) if e.sources is not None else None
+    for e, srcs in timeline:
         if e.perturbation and not sc.perturbation.active:
             raise DbmcError(
                 f"scenario timeline event at t = {e.t} switches the perturbation on, but "
