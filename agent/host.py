@@ -18,9 +18,15 @@
 
 Zenoh callbacks only file samples into one queue; this thread does the rest
 in batches (``agent.batch``), so a slow step pushes back on the router
-instead of racing it. Per-key subscriptions keep the traffic a host receives
-to what its agents need: measured here, they run a 500-node swarm on two
-hosts about 1.5x as fast as one ``state/*`` subscriber filtering everything.
+instead of racing it. The state callbacks run directly on the thread that
+delivers the sample (``indirect=False``): the own agents' states inside
+``put`` on this thread, the others' on Zenoh's receive thread. zenoh-python's
+default hands every sample to a Python thread of the subscriber's own, and
+with one subscriber per neighbour those threads convoy on the GIL: measured
+here, direct callbacks run the 500-node swarm on two hosts about 1.6x as fast.
+Per-key subscriptions keep the traffic a host receives to what its agents
+need (with the default callbacks they ran that swarm about 1.5x as fast as
+one ``state/*`` subscriber filtering everything).
 """
 
 from __future__ import annotations
@@ -79,6 +85,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def direct(callback: Any) -> zenoh.handlers.Callback:
+    """A callback run on the delivering thread; it must only enqueue."""
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 class Stopped(Exception):
     """The run ends early; ``reason`` says why (stop, signal, orchestrator gone)."""
 
@@ -122,6 +133,9 @@ class Host:
         self.col_of = {keys.state(run, s): c for c, s in enumerate(cfg.senders)}
         self.inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
         self.received = 0
+        self.received_remote = 0  # of those, from other hosts (through the router)
+        own = set(cfg.ids)
+        self.remote_col = np.array([s not in own for s in cfg.senders], dtype=bool)
         self.used = 0
         self.sent = 0
         self.missed_ticks = 0
@@ -139,13 +153,15 @@ class Host:
         # Own agents' states by local delivery, the other senders' one key each:
         # the router forwards to this host only the states it needs.
         local = zenoh.Locality.SESSION_LOCAL
-        held.append(s.declare_subscriber(keys.states(run), self._on_state, allowed_origin=local))
+        held.append(s.declare_subscriber(keys.states(run), direct(self._on_state), allowed_origin=local))
         own = set(self.cfg.ids)
         for c, sender in enumerate(self.cfg.senders):
             if sender not in own:
                 held.append(
                     s.declare_subscriber(
-                        keys.state(run, sender), self._on_remote(c), allowed_origin=zenoh.Locality.REMOTE
+                        keys.state(run, sender),
+                        direct(self._on_remote(c)),
+                        allowed_origin=zenoh.Locality.REMOTE,
                     )
                 )
         held.append(s.declare_subscriber(keys.ctrl(run, "start"), self._on_ctrl(START)))
@@ -207,6 +223,7 @@ class Host:
         self.received += len(cols)
         if not cols:
             return
+        self.received_remote += int(np.count_nonzero(self.remote_col[cols]))
         rec = batch.decode(datas)
         if rec is not None:
             c = np.array(cols)
@@ -376,6 +393,7 @@ class Host:
             "rounds": self.k,
             "sent": self.sent,
             "received": self.received,
+            "received_remote": self.received_remote,
             "used": self.used,
             "dropped": dict(self.dropped),
             "missed_ticks": self.missed_ticks,

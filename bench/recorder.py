@@ -37,7 +37,7 @@ from dbmc import keys, scenario
 from recorder import info, reader
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
 from recorder.mcaplog import CHUNK_SIZE, SCHEMAS, McapLog
-from recorder.record import Recorder
+from recorder.record import BATCH, Recorder
 from recorder.stream import LiveView
 
 ROUNDS = 400  # 500 nodes x 401 rounds = 200,500 state messages
@@ -87,7 +87,8 @@ def floor(feed: Feed, path: Path) -> float:
 
 def in_process(feed: Feed, path: Path) -> float:
     """The recorder's handling of the same states without Zenoh: wire payloads
-    through ``Recorder.on_sample`` (decode, errors, MCAP write, rounds)."""
+    through ``Recorder.on_samples`` in bursts of ``BATCH`` (decode, errors,
+    MCAP write, rounds)."""
     ids = feed.describe["ids"]
     msgs = [
         (keys.state("bench", ids[i]), payload) for k in range(len(feed.x)) for i, payload in feed.payloads(k)
@@ -96,10 +97,10 @@ def in_process(feed: Feed, path: Path) -> float:
     rec = Recorder("bench", feed.describe, log, LiveView(feed.describe, None, 0.1, 0.3))
     rec.on_sample(keys.truth("bench"), json.dumps(feed.truths[0]).encode(), time.time_ns(), time.monotonic())
     t0 = time.perf_counter()
-    for j, (key, payload) in enumerate(msgs):
-        rec.on_sample(key, payload, time.time_ns(), time.monotonic())
-        if not j & 1023:
-            rec.tick(time.monotonic())
+    for j in range(0, len(msgs), BATCH):  # as the recorder's loop takes them off Zenoh
+        burst = msgs[j : j + BATCH]
+        rec.on_samples([k for k, _ in burst], [p for _, p in burst], time.time_ns(), time.monotonic())
+        rec.tick(time.monotonic())
     rec.tick(time.monotonic(), everything=True)
     log.finish(rec.counts("done"))
     return len(msgs) / (time.perf_counter() - t0)

@@ -2,13 +2,16 @@
 
 - ceiling: one publisher process (500 publishers, one per key, 40-byte
   messages, reliable + blocking like the agents) and one subscriber process
-  (a ``state/*`` FifoChannel, like a host): messages per second delivered;
+  (a ``state/*`` FifoChannel, zenoh-python's fastest receiver here): messages per second delivered;
 - swarm: ``dbmc launch --connect`` of the paper's 500-node PPT experiment in
   lockstep for 2,000 rounds: agent-rounds per second, state messages
   delivered per second (to the hosts and to the orchestrator's collector),
   that rate over the ceiling, and each host's peak memory;
 - realtime: the largest swarm (RGG at the paper's density) that keeps 20
   ticks per sim second at speed 1 with fewer than 1% missed ticks.
+
+Ceiling and swarm run three times, interleaved; the best of each is
+reported (the best ceiling is the stricter baseline).
 
 Targets: swarm deliveries >= 50% of the ceiling, >= 30,000 agent-rounds/s.
 """
@@ -27,6 +30,7 @@ from agent import net
 from dbmc import wire
 
 CEILING_MESSAGES = 400_000
+REPEAT = 3
 CEILING_KEYS = 500
 SWARM_DURATION = 20.0  # 2,000 rounds of Δ = 0.01
 REALTIME_SIZES = (400, 800, 1600, 3200, 6400, 12800)
@@ -111,43 +115,68 @@ def realtime_ok(endpoint: str, n: int) -> tuple[bool, float]:
     return share < 0.01, share
 
 
+def swarm(endpoint: str, run_id: str) -> dict[str, Any]:
+    """One lockstep launch of the paper's experiment and its delivery counts."""
+    doc = launch(endpoint, "--duration", str(SWARM_DURATION), "--run-id", run_id)
+    hosts, run_s = doc["hosts"], doc["run_s"]
+    remote = sum(h["received_remote"] for h in hosts.values())
+    local = sum(h["received"] for h in hosts.values()) - remote
+    collector = doc["collector"]["states"]
+    return {
+        "doc": doc,
+        "run_s": run_s,
+        "agent_rounds": doc["summary"]["n"] * doc["summary"]["rounds"] / run_s,
+        "delivered": (local + remote + collector) / run_s,
+        "local": local / run_s,
+        "remote": remote / run_s,
+        "collector": collector / run_s,
+        "sent": sum(h["sent"] for h in hosts.values()) / run_s,
+    }
+
+
 def main() -> None:
     session, endpoint = net.open_router()
     with session:
-        raw = ceiling(endpoint)
-        print(f"  ceiling: 1 publisher -> router -> 1 subscriber, {wire.SIZE} B messages: {raw:,.0f} msg/s")
-        doc = launch(endpoint, "--duration", str(SWARM_DURATION), "--run-id", "bench")
+        raws: list[float] = []
+        runs: list[dict[str, Any]] = []
+        for rep in range(REPEAT):  # interleaved, so both see the same machine
+            raws.append(ceiling(endpoint))
+            runs.append(swarm(endpoint, f"bench{rep}"))
+        raw, best = max(raws), max(runs, key=lambda r: r["delivered"])
+        print(
+            f"  ceiling: 1 publisher -> router -> 1 subscriber, {wire.SIZE} B messages: {raw:,.0f} msg/s "
+            f"(best of {REPEAT}: {', '.join(f'{r:,.0f}' for r in raws)})"
+        )
+        doc = best["doc"]
         s, hosts = doc["summary"], doc["hosts"]
-        agent_rounds = s["n"] * s["rounds"]
-        to_hosts = sum(h["received"] for h in hosts.values())
-        to_collector = doc["collector"]["states"]
-        delivered = (to_hosts + to_collector) / doc["run_s"]
-        sent = sum(h["sent"] for h in hosts.values())
-        run_s = doc["run_s"]
+        spans = ", ".join(f"{r['run_s']:.1f}" for r in runs)
         print(
             f"  swarm: n={s['n']}, {s['rounds']} rounds, {len(hosts)} hosts, lockstep "
-            f"{s['protocol']['kind']}, {run_s:.1f} s from start to the last round"
+            f"{s['protocol']['kind']}, best of {REPEAT} "
+            f"({spans} s from start to the last round)"
         )
-        print(f"    agent-rounds/s          {agent_rounds / run_s:>12,.0f}   (target >= 30,000)")
+        print(f"    agent-rounds/s          {best['agent_rounds']:>12,.0f}   (target >= 30,000)")
         print(
-            f"    delivered states/s      {delivered:>12,.0f}   = {delivered / raw:.0%} of the ceiling "
-            f"(target >= 50%)"
+            f"    delivered states/s      {best['delivered']:>12,.0f}   "
+            f"= {best['delivered'] / raw:.0%} of the best ceiling (target >= 50%)"
         )
-        print(f"      to the hosts          {to_hosts / run_s:>12,.0f}   (own agents locally, others by key)")
-        print(f"      to the collector      {to_collector / run_s:>12,.0f}")
-        print(f"    published states/s      {sent / run_s:>12,.0f}")
+        print(f"      to the hosts, in-process   {best['local']:>9,.0f}   (own agents, session-local)")
+        print(f"      to the hosts, via router   {best['remote']:>9,.0f}   (other hosts' agents, by key)")
+        print(f"      to the collector           {best['collector']:>9,.0f}   (every state, via router)")
+        print(f"    published states/s      {best['sent']:>12,.0f}")
         for h in sorted(hosts):
             print(f"    host {h}: {hosts[h]['agents']} agents, peak RSS {hosts[h]['peak_rss_mb']:.0f} MB")
         print(f"    theorem checks: {s['checks_passed']} passed, {s['checks_failed']} failed")
-        best = None
+        largest = None
         for n in REALTIME_SIZES:
             ok, share = realtime_ok(endpoint, n)
             verdict = "ok" if ok else "too many"
             print(f"  realtime 20 ticks/sim s, n={n}: missed ticks {share:.2%} -> {verdict}")
             if not ok:
                 break
-            best = n
-        print(f"  largest realtime swarm with < 1% missed ticks: {best or f'< {REALTIME_SIZES[0]}'} agents")
+            largest = n
+        shown = largest or f"< {REALTIME_SIZES[0]}"
+        print(f"  largest realtime swarm with < 1% missed ticks: {shown} agents")
 
 
 if __name__ == "__main__":

@@ -80,6 +80,24 @@ class Truths:
         self._span = (lo, hi, found)
         return found
 
+    def errors(self, rounds: np.ndarray, nodes: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """e = x - x*[node] against the truth in force at each state's round;
+        NaN where no truth applies yet (``at`` is None)."""
+        e = np.full(len(x), np.nan)
+        if not self.items:
+            return e
+        starts = np.array([item.round for item in self.items], dtype=np.int64)
+        seg = np.searchsorted(starts, rounds, side="right") - 1
+        lo, hi = int(seg.min()), int(seg.max())
+        if lo == hi:  # the usual case: one truth for the whole batch
+            if lo >= 0:
+                np.subtract(x, self.items[lo].x_star[nodes], out=e)
+            return e
+        for j in range(max(lo, 0), hi + 1):
+            m = seg == j
+            e[m] = x[m] - self.items[j].x_star[nodes[m]]
+        return e
+
 
 @dataclass
 class _Pending:
@@ -115,6 +133,23 @@ class Rounds:
             p = self._pending[k] = _Pending(np.full(self.n, np.nan), now)
         p.x[i] = x
         p.count += 1
+
+    def add_many(self, nodes: np.ndarray, rounds: np.ndarray, x: np.ndarray, now: float) -> None:
+        """``add`` for many states at once (same result, in one pass per round)."""
+        lo, hi = int(rounds.min()), int(rounds.max())
+        for k in range(lo, hi + 1) if hi - lo < 64 else np.unique(rounds).tolist():
+            m = rounds == k if lo != hi else slice(None)
+            count = len(rounds) if lo == hi else int(np.count_nonzero(m))
+            if not count:
+                continue
+            p = self._pending.get(k)
+            if p is None:
+                if k < self.next:
+                    self.late += count
+                    continue
+                p = self._pending[k] = _Pending(np.full(self.n, np.nan), now)
+            p.x[nodes[m]] = x[m]
+            p.count += count
 
     def pop(self, now: float, everything: bool = False) -> list[Row]:
         """Rounds ready at wall time ``now`` (all of them with ``everything``)."""

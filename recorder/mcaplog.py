@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from mcap.decoder import DecoderFactory
 from mcap.records import Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -217,12 +218,46 @@ class McapLog:
         e: float | None,
     ) -> None:
         """One decoded state message (floats written as shortest round-trip reprs: exact)."""
-        ch = self._states.get(key)
-        if ch is None:
-            ch = self._states[key] = (self.channel(key), f'{{"node":{json.dumps(node)},"index":{index},')
+        ch = self._states.get(key) or self._state_channel(key, node, index)
         ev = "null" if e is None else repr(e)
         data = f'{ch[1]}"round":{round_},"t":{t!r},"x":{x!r},"epoch":{epoch},"e":{ev}}}'.encode()
-        self._w.add_message(ch[0], recv_ns, data, max(0, round(t * 1e9)))
+        self._w.add_message(ch[0], recv_ns, data, sim_ns(t))
+
+    def states(
+        self,
+        keys: list[str],
+        nodes: list[str],
+        index: np.ndarray,
+        recv_ns: int,
+        rounds: np.ndarray,
+        t: np.ndarray,
+        x: np.ndarray,
+        epoch: np.ndarray,
+        e: np.ndarray,
+    ) -> None:
+        """Many decoded states, each exactly as ``state`` writes it (``e`` NaN: null)."""
+        add, known = self._w.add_message, self._states
+        pub = np.maximum(0, np.rint(t * 1e9)).astype(np.int64).tolist()
+        has_e = not np.isnan(e).any()
+        e_items = e.tolist() if has_e else [None if v != v else v for v in e.tolist()]
+        cols = (index.tolist(), rounds.tolist(), t.tolist(), x.tolist(), epoch.tolist(), e_items, pub)
+        # The pieces a round's states share, formatted once a batch.
+        mids: dict[tuple[int, float], str] = {}
+        tails: dict[int, str] = {}
+        for key, i, k, tk, xk, ep, ek, pk in zip(keys, *cols, strict=True):
+            ch = known.get(key) or self._state_channel(key, nodes[i], i)
+            mid = mids.get((k, tk))
+            if mid is None:
+                mid = mids[(k, tk)] = f'"round":{k},"t":{tk!r},"x":'
+            tail = tails.get(ep)
+            if tail is None:
+                tail = tails[ep] = f',"epoch":{ep},"e":'
+            ev = repr(ek) if has_e or ek is not None else "null"
+            add(ch[0], recv_ns, f"{ch[1]}{mid}{xk!r}{tail}{ev}}}".encode(), pk)
+
+    def _state_channel(self, key: str, node: str, index: int) -> tuple[int, str]:
+        ch = self._states[key] = (self.channel(key), f'{{"node":{json.dumps(node)},"index":{index},')
+        return ch
 
     def message(self, key: str, recv_ns: int, obj: Any) -> None:
         """A JSON message (publish time = its ``t`` when it has one)."""

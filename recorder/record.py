@@ -25,9 +25,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
-from agent import net
+from agent import batch, net
 from dbmc import keys, wire
 from dbmc.errors import DbmcError
 from dbmc.topology import compile_graph
@@ -200,6 +201,38 @@ class Recorder:
                 float(t) if isinstance(t, int | float) else None,
                 f"{key.split('/', 2)[-1]}: {json.dumps(obj)}",
             )
+
+    def on_samples(self, keys_: list[str], payloads: list[bytes], recv_ns: int, now: float) -> None:
+        """Samples as received, in order; a stretch of well-formed states goes
+        in one pass (``dbmc.wire.decode_many``), anything else one by one."""
+        self.last_message = now
+        idx = [self.key_index.get(k, -1) for k in keys_]
+        j, n = 0, len(keys_)
+        while j < n:
+            if idx[j] < 0:
+                self.on_sample(keys_[j], payloads[j], recv_ns, now)
+                j += 1
+                continue
+            end = j + 1
+            while end < n and idx[end] >= 0:
+                end += 1
+            self._state_run(keys_[j:end], idx[j:end], payloads[j:end], recv_ns, now)
+            j = end
+
+    def _state_run(
+        self, keys_: list[str], idx: list[int], payloads: list[bytes], recv_ns: int, now: float
+    ) -> None:
+        rec = batch.decode(payloads)
+        nodes = np.array(idx, dtype=np.int64)
+        if rec is None or not np.array_equal(rec["node"], nodes):
+            for key, payload in zip(keys_, payloads, strict=True):
+                self.on_state(key, payload, recv_ns, now)
+            return
+        r, x = rec["round"].astype(np.int64), rec["x"]
+        e = self.live.truths.errors(r, nodes, x)
+        self.log.states(keys_, self.ids, nodes, recv_ns, r, rec["t"], x, rec["epoch"], e)
+        self.rounds.add_many(nodes, r, x, now)
+        self.states += len(idx)
 
     def on_state(self, key: str, payload: bytes, recv_ns: int, now: float) -> None:
         try:
@@ -377,17 +410,17 @@ def _take(sub: Any, rec: Recorder) -> int:
     Taking them off the queue in a burst, then handling them, wakes a
     publisher blocked on the full queue once a burst instead of once a
     message; the samples of a burst share one receive time."""
-    batch = []
-    while len(batch) < BATCH:
+    samples = []
+    while len(samples) < BATCH:
         sample = sub.try_recv()
         if sample is None:
             break
-        batch.append(sample)
-    if batch:
-        recv_ns, now = time.time_ns(), time.monotonic()
-        for sample in batch:
-            rec.on_sample(str(sample.key_expr), sample.payload.to_bytes(), recv_ns, now)
-    return len(batch)
+        samples.append(sample)
+    if samples:
+        keys_ = [str(sample.key_expr) for sample in samples]
+        payloads = [sample.payload.to_bytes() for sample in samples]
+        rec.on_samples(keys_, payloads, time.time_ns(), time.monotonic())
+    return len(samples)
 
 
 def _report(out: Path, sinks: Sinks | None, c: dict[str, Any]) -> None:

@@ -455,3 +455,61 @@ def test_user_mistakes_get_clear_errors(router: tuple[zenoh.Session, str], tmp_p
     assert not (tmp_path / "n.mcap").exists()
     r = dbmc("view", str(tmp_path / "x.rrd"))
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path) -> None:
+    """``Recorder.on_samples`` (the recorder's loop) and ``on_sample`` per message give
+    the same MCAP messages, counts and live rounds, across a truth change, states
+    before any truth, rounds out of order, a malformed and a foreign message."""
+    from dbmc import keys
+    from recorder.mcaplog import McapLog
+    from recorder.record import Recorder
+    from recorder.stream import LiveView
+
+    p = prepared(n=30, duration=1.0, change=0.5)
+    feed = reference_feed(p, "eq")
+    first, second = feed.truths
+    rng = np.random.default_rng(7)
+    msgs: list[tuple[str, bytes]] = []
+    for k in range(len(feed.x)):
+        batch = [(keys.state("eq", feed.describe["ids"][i]), pl) for i, pl in feed.payloads(k)]
+        batch = [batch[j] for j in rng.permutation(len(batch))]
+        # Each truth arrives amid the states of the round it applies from.
+        for truth, at in ((first, 10), (second, 15)):
+            if k == truth["round"]:
+                batch.insert(at, (keys.truth("eq"), json.dumps(truth).encode()))
+        msgs.extend(batch)
+        if k == 10:
+            msgs.append((keys.state("eq", feed.describe["ids"][4]), b"garbage"))
+            msgs.append((keys.state("eq", "not-a-node"), batch[0][1]))
+    # Swap neighbouring rounds' states, as two hosts' interleaving would.
+    msgs[200], msgs[260] = msgs[260], msgs[200]
+
+    def run(path: Path, batched: bool) -> tuple[list[tuple[str, bytes, int]], dict[str, Any], Any]:
+        log = McapLog(path, "eq")
+        rec = Recorder("eq", feed.describe, log, LiveView(feed.describe, None, 0.1, 0.3))
+        for j in range(0, len(msgs), 37):
+            burst = msgs[j : j + 37]
+            recv_ns, now = 1_000_000 + j, float(j)
+            if batched:
+                rec.on_samples([k for k, _ in burst], [d for _, d in burst], recv_ns, now)
+            else:
+                for key, data in burst:
+                    rec.on_sample(key, data, recv_ns, now)
+        rows = rec.rounds.pop(1e9, everything=True)
+        log.finish(rec.counts("done"))
+        with open(path, "rb") as f:
+            out = [
+                (c.topic, m.data, m.publish_time, m.log_time)
+                for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+            ]
+        return out, rec.counts("done"), [(r.round, r.nodes, r.x.tolist()) for r in rows]
+
+    one, counts_one, rows_one = run(tmp_path / "one.mcap", batched=False)
+    many, counts_many, rows_many = run(tmp_path / "many.mcap", batched=True)
+    assert len(one) > feed.x.size
+    assert many == one
+    assert counts_many == counts_one and counts_one["malformed"] == 2
+    assert rows_many == rows_one
+    decoded = [json.loads(d) for t, d, *_ in one if "/state/" in t]
+    assert any(d["e"] is None for d in decoded) and any(d["e"] is not None for d in decoded)
