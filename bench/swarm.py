@@ -10,8 +10,10 @@
 - realtime: the largest swarm (RGG at the paper's density) that keeps 20
   ticks per sim second at speed 1 with fewer than 1% missed ticks.
 
-Ceiling and swarm run three times, interleaved; the best of each is
-reported (the best ceiling is the stricter baseline).
+Ceiling and swarm run three times, interleaved, so both see the same
+machine; the ratio is median over median, and best over best is shown too
+(the ceiling is bimodal here, ~270k or ~440k msg/s, by where the scheduler
+puts the two processes).
 
 Targets: swarm deliveries >= 50% of the ceiling, >= 30,000 agent-rounds/s.
 """
@@ -19,6 +21,7 @@ Targets: swarm deliveries >= 50% of the ceiling, >= 30,000 agent-rounds/s.
 from __future__ import annotations
 
 import json
+import statistics
 import subprocess
 import sys
 import time
@@ -142,28 +145,33 @@ def main() -> None:
         for rep in range(REPEAT):  # interleaved, so both see the same machine
             raws.append(ceiling(endpoint))
             runs.append(swarm(endpoint, f"bench{rep}"))
-        raw, best = max(raws), max(runs, key=lambda r: r["delivered"])
+        raw, raw_best = statistics.median(raws), max(raws)
+        ranked = sorted(runs, key=lambda r: r["delivered"])
+        mid, best = ranked[len(ranked) // 2], ranked[-1]
         print(
-            f"  ceiling: 1 publisher -> router -> 1 subscriber, {wire.SIZE} B messages: {raw:,.0f} msg/s "
-            f"(best of {REPEAT}: {', '.join(f'{r:,.0f}' for r in raws)})"
+            f"  ceiling: 1 publisher -> router -> 1 subscriber, {wire.SIZE} B messages: median "
+            f"{raw:,.0f} msg/s (runs: {', '.join(f'{r:,.0f}' for r in raws)})"
         )
-        doc = best["doc"]
+        doc = mid["doc"]
         s, hosts = doc["summary"], doc["hosts"]
         spans = ", ".join(f"{r['run_s']:.1f}" for r in runs)
         print(
-            f"  swarm: n={s['n']}, {s['rounds']} rounds, {len(hosts)} hosts, lockstep "
-            f"{s['protocol']['kind']}, best of {REPEAT} "
-            f"({spans} s from start to the last round)"
+            f"  swarm: n={s['n']}, {s['rounds']} rounds, {len(hosts)} hosts (--procs default), lockstep "
+            f"{s['protocol']['kind']}; the median run of {REPEAT} ({spans} s from start to the last round)"
         )
-        print(f"    agent-rounds/s          {best['agent_rounds']:>12,.0f}   (target >= 30,000)")
+        print(f"    agent-rounds/s          {mid['agent_rounds']:>12,.0f}   (target >= 30,000)")
         print(
-            f"    delivered states/s      {best['delivered']:>12,.0f}   "
-            f"= {best['delivered'] / raw:.0%} of the best ceiling (target >= 50%)"
+            f"    delivered states/s      {mid['delivered']:>12,.0f}   "
+            f"= {mid['delivered'] / raw:.0%} of the median ceiling (target >= 50%)"
         )
-        print(f"      to the hosts, in-process   {best['local']:>9,.0f}   (own agents, session-local)")
-        print(f"      to the hosts, via router   {best['remote']:>9,.0f}   (other hosts' agents, by key)")
-        print(f"      to the collector           {best['collector']:>9,.0f}   (every state, via router)")
-        print(f"    published states/s      {best['sent']:>12,.0f}")
+        print(f"      to the hosts, in-process   {mid['local']:>9,.0f}   (own agents, session-local)")
+        print(f"      to the hosts, via router   {mid['remote']:>9,.0f}   (other hosts' agents, by key)")
+        print(f"      to the collector           {mid['collector']:>9,.0f}   (every state, via router)")
+        print(f"    published states/s      {mid['sent']:>12,.0f}")
+        print(
+            f"    best against best: {best['delivered']:,.0f} / {raw_best:,.0f} = "
+            f"{best['delivered'] / raw_best:.0%} of the ceiling"
+        )
         for h in sorted(hosts):
             print(f"    host {h}: {hosts[h]['agents']} agents, peak RSS {hosts[h]['peak_rss_mb']:.0f} MB")
         print(f"    theorem checks: {s['checks_passed']} passed, {s['checks_failed']} failed")

@@ -172,6 +172,9 @@ class Recorder:
         self.malformed_key = f"{keys.run_root(run)}/recorder/malformed"
         self.states = 0
         self.malformed = 0
+        # Process CPU time (all threads) at the first and the latest state.
+        self.cpu_first: float | None = None
+        self.cpu_last = 0.0
         self.stop: dict[str, Any] | None = None
         self.last_message = time.monotonic()
 
@@ -206,6 +209,8 @@ class Recorder:
         """Samples as received, in order; a stretch of well-formed states goes
         in one pass (``dbmc.wire.decode_many``), anything else one by one."""
         self.last_message = now
+        if self.cpu_first is None:
+            self.cpu_first = time.process_time()
         idx = [self.key_index.get(k, -1) for k in keys_]
         j, n = 0, len(keys_)
         while j < n:
@@ -218,6 +223,7 @@ class Recorder:
                 end += 1
             self._state_run(keys_[j:end], idx[j:end], payloads[j:end], recv_ns, now)
             j = end
+        self.cpu_last = time.process_time()
 
     def _state_run(
         self, keys_: list[str], idx: list[int], payloads: list[bytes], recv_ns: int, now: float
@@ -289,6 +295,7 @@ class Recorder:
             "malformed": self.malformed,
             "lost": None if not isinstance(published, int) else max(0, published - received),
             "late_for_stream": self.rounds.late,
+            "cpu_s": None if self.cpu_first is None else round(self.cpu_last - self.cpu_first, 3),
             **self.live.lag_stats(),
         }
 

@@ -36,6 +36,7 @@ from dbmc import scenario
 from dbmc.simulate import reference
 from dbmc_cli import report
 from dbmc_cli.main import main as cli_main
+from recorder import reader
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
 from recorder.mcaplog import JsonDecoderFactory
 from recorder.stream import rerun_cli
@@ -182,6 +183,8 @@ def test_round_trip_reproduces_the_published_trajectory(recorded: dict[str, Any]
         truth = feed.truths[1] if k >= change else feed.truths[0]
         assert e == xv - truth["x_star"][i]
     assert f"published {recorded['published']}, lost 0" in recorded["stderr"]
+    counts = reader.read(recorded["out"]).counts
+    assert counts is not None and counts["cpu_s"] > 0  # the recorder's cost, for the bench
 
 
 def test_info_matches_the_core_checks(recorded: dict[str, Any]) -> None:
@@ -503,7 +506,8 @@ def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path)
                 (c.topic, m.data, m.publish_time, m.log_time)
                 for _, c, m in make_reader(f).iter_messages(log_time_order=False)
             ]
-        return out, rec.counts("done"), [(r.round, r.nodes, r.x.tolist()) for r in rows]
+        counts = {k: v for k, v in rec.counts("done").items() if k != "cpu_s"}  # a timing
+        return out, counts, [(r.round, r.nodes, r.x.tolist()) for r in rows]
 
     one, counts_one, rows_one = run(tmp_path / "one.mcap", batched=False)
     many, counts_many, rows_many = run(tmp_path / "many.mcap", batched=True)
