@@ -3,22 +3,19 @@
 #
 #   docker compose up            # then: docker compose logs -f orchestrator
 #
-# The dbmc services run this checkout (mounted at /app) in the official Python
-# image; the first start installs it. The orchestrator waits for the recorder's
-# token and for both hosts' agents before it starts the run, so the start order
-# of the containers does not matter. Outputs land in ./out.
+# The dbmc services run the image built from ./Dockerfile (this checkout,
+# installed once at build: `docker compose build`, or on the first `up`). The
+# orchestrator waits for the recorder's token and for both hosts' agents before
+# it starts the run, so the start order of the containers does not matter.
+# Outputs land in ./out.
 # tests/test_swarm_faults.py parses this file and checks every command
-# against the real argument parsers.
+# against the real argument parsers, and the Dockerfile against the tree.
 
 x-dbmc: &dbmc
-  image: python:3.11-slim
-  working_dir: /app
+  build: .
+  image: dbmc:local
   volumes:
-    - .:/app
-  environment:
-    RERUN_ANALYTICS: "false"
-    CI: "true"
-  entrypoint: ["sh", "-c", "pip install --quiet --root-user-action=ignore -e . && exec \"$$@\"", "dbmc"]
+    - ./out:/app/out
   depends_on: [router]
 
 services:

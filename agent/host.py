@@ -85,9 +85,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def direct(callback: Any) -> zenoh.handlers.Callback:
-    """A callback run on the delivering thread; it must only enqueue."""
-    return zenoh.handlers.Callback(callback, indirect=False)
+def direct(callback: Any) -> Any:
+    """A callback run on the delivering thread; it must only enqueue. (A
+    zenoh-python without ``indirect`` gets the plain callback.)"""
+    try:
+        return zenoh.handlers.Callback(callback, indirect=False)
+    except TypeError:
+        return callback
 
 
 class Stopped(Exception):

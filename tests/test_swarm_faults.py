@@ -170,3 +170,29 @@ def test_docker_compose_commands_use_real_flags() -> None:
     for name, svc in services.items():
         if name != "router":
             assert "router" in svc.get("depends_on", []), name
+
+
+def test_docker_image_holds_every_package_and_compose_uses_it() -> None:
+    """Without a Docker engine here: the Dockerfile copies what pyproject installs
+    (every package, from paths that exist) and every dbmc service runs that image."""
+    import tomllib
+
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    copied: set[str] = set()
+    lines = (ROOT / "Dockerfile").read_text().splitlines()
+    assert lines[0].startswith("#") and any(x.startswith("FROM python:3.11") for x in lines)
+    for line in lines:
+        if line.startswith("COPY "):
+            *sources, _dest = line.split()[1:]
+            for src in sources:
+                assert (ROOT / src).exists(), f"Dockerfile copies a missing path: {src}"
+                copied.add(src)
+    assert set(packages) <= copied and "pyproject.toml" in copied
+    assert any(x.startswith("RUN pip install") and x.rstrip().endswith(" .") for x in lines)
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert not set(packages) & set(ignored)
+    services = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
+    for name, svc in services.items():
+        if name != "router":
+            assert svc["build"] == "." and svc["image"] == "dbmc:local", name
+            assert "./out:/app/out" in svc["volumes"], name

@@ -1,0 +1,13 @@
+# The dbmc image for docker-compose.yml: this checkout, installed once at build.
+FROM python:3.11-slim
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY dbmc ./dbmc
+COPY dbmc_cli ./dbmc_cli
+COPY agent ./agent
+COPY orchestrator ./orchestrator
+COPY recorder ./recorder
+COPY scenarios ./scenarios
+RUN pip install --no-cache-dir --root-user-action=ignore .
+# No usage data from rerun; no progress bars in container logs.
+ENV CI=true RERUN_ANALYTICS=false
