@@ -10,7 +10,7 @@
 - realtime: the largest swarm (RGG at the paper's density) that keeps 20
   ticks per sim second at speed 1 with fewer than 1% missed ticks.
 
-Ceiling and swarm run three times, interleaved, so both see the same
+Ceiling and swarm run five times, interleaved, so both see the same
 machine; the ratio is median over median, and best over best is shown too
 (the ceiling is bimodal here, ~270k or ~440k msg/s, by where the scheduler
 puts the two processes).
@@ -33,7 +33,7 @@ from agent import net
 from dbmc import wire
 
 CEILING_MESSAGES = 400_000
-REPEAT = 3
+REPEAT = 5
 CEILING_KEYS = 500
 SWARM_DURATION = 20.0  # 2,000 rounds of Δ = 0.01
 REALTIME_SIZES = (400, 800, 1600, 3200, 6400, 12800)
