@@ -9,12 +9,12 @@
 - the same without rerun (MCAP only), to show what the stream costs;
 - the recorder's own handling of the same states in process (no Zenoh, no
   other process competing for the cores): a steadier figure on a shared machine;
-- a 500-node swarm (``dbmc launch``, recorder spawned by it, 1,000 rounds):
-  loss, lag, bytes per state, the rate the swarm publishes at with the
-  recorder and without one (the recorder keeps up when nothing is lost and
-  the swarm's pace is unchanged, so that rate is the swarm's, not the
-  recorder's limit), and the recorder's cost: states per second of its own
-  CPU time (``cpu_s`` in its counts), against the floor's per CPU second.
+- a 500-node swarm (``dbmc launch``, recorder spawned by it, 1,500 rounds)
+  with the floor writing again and again beside it, so both see the same
+  load: loss, lag, bytes per state, the rate the swarm publishes at with the
+  recorder and without one, the recorder's msg/s against the floor's under
+  that load, and the recorder's cost: states per second of its own CPU time
+  (``cpu_s`` in its counts) against the floor's per CPU second.
 
 Targets: recorder ≥ 50% of the floor's messages per second, zero loss,
 rerun stream lag under 1 s of wall time. Also prints MCAP bytes per state.
@@ -220,7 +220,7 @@ def main() -> None:
     )
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        floors: list[tuple[float, float]] = []
+        floors: list[dict[str, float]] = []
         handling: list[float] = []
         runs: dict[bool, list[dict[str, Any]]] = {True: [], False: []}
         for rep in range(REPEAT):

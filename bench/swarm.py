@@ -12,7 +12,7 @@
 
 Ceiling and swarm run five times, interleaved, so both see the same
 machine; the ratio is median over median, and best over best is shown too
-(the ceiling is bimodal here, ~270k or ~440k msg/s, by where the scheduler
+(the ceiling varies here from ~270k to ~440k msg/s, by where the scheduler
 puts the two processes).
 
 Targets: swarm deliveries >= 50% of the ceiling, >= 30,000 agent-rounds/s.

@@ -172,7 +172,8 @@ class Recorder:
         self.malformed_key = f"{keys.run_root(run)}/recorder/malformed"
         self.states = 0
         self.malformed = 0
-        # Process CPU time (all threads) at the first and the latest state.
+        # Process CPU time (all threads) as the first burst of samples came in and
+        # after the latest one: what recording cost, apart from waiting for messages.
         self.cpu_first: float | None = None
         self.cpu_last = 0.0
         self.stop: dict[str, Any] | None = None
