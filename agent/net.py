@@ -16,6 +16,12 @@ import zenoh
 
 from dbmc.errors import DbmcError
 
+#: The embedded router's TCP send buffer per link, bytes. Left to the kernel it
+#: grows to megabytes, and a subscriber slower than the swarm (the recorder)
+#: then has seconds of states queued in the router's socket; 128 KiB keeps
+#: that to a fraction of a second and pushes back on the publishers sooner.
+ROUTER_SNDBUF = 128 * 1024
+
 RELIABLE = {
     "congestion_control": zenoh.CongestionControl.BLOCK,
     "reliability": zenoh.Reliability.RELIABLE,
@@ -48,18 +54,24 @@ def open_router(host: str = "127.0.0.1", tries: int = 5) -> tuple[zenoh.Session,
     for _ in range(tries):
         endpoint = f"tcp/{host}:{free_port(host)}"
         try:
-            return zenoh.open(config("router", listen=endpoint)), endpoint
+            conf = config("router", listen=endpoint)
+            conf.insert_json5("transport/link/tcp/so_sndbuf", str(ROUTER_SNDBUF))
+            return zenoh.open(conf), endpoint
         except zenoh.ZError as exc:  # the port was taken between probe and bind
             last = exc
     raise DbmcError(f"cannot start an embedded Zenoh router on {host} ({last})")
 
 
-def open_client(endpoint: str, timeout: float) -> zenoh.Session:
-    """A client session on the router at ``endpoint``, retrying until ``timeout``."""
+def open_client(endpoint: str, timeout: float, rcvbuf: int | None = None) -> zenoh.Session:
+    """A client session on the router at ``endpoint``, retrying until ``timeout``;
+    ``rcvbuf`` sets its TCP receive buffer (bytes) instead of the kernel's."""
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return zenoh.open(config("client", connect=endpoint))
+            conf = config("client", connect=endpoint)
+            if rcvbuf:
+                conf.insert_json5("transport/link/tcp/so_rcvbuf", str(rcvbuf))
+            return zenoh.open(conf)
         except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
                 raise DbmcError(

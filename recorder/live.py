@@ -6,9 +6,10 @@ the round it applies from), so errors re-base exactly at a source change.
 Bounds and bands are ``dbmc.checks``'s; nothing here recomputes a truth.
 
 Rounds are emitted in order: a round as soon as every node's state for it
-arrived, or ``max_wait`` wall seconds after its first state arrived (missing
+was taken in, or ``max_wait`` wall seconds after its first one was (missing
 nodes keep their previous value). That bounds how long a message waits
-before it reaches the rerun stream.
+before it reaches the rerun stream; its lag counts from when it reached the
+router, so queues on the way count too.
 """
 
 from __future__ import annotations
@@ -102,7 +103,8 @@ class Truths:
 @dataclass
 class _Pending:
     x: np.ndarray
-    first: float  # wall time of the first state of this round
+    first: float  # when the round's first state was taken in (for max_wait)
+    arrived: float  # when it reached the router (for the lag)
     count: int = 0
 
 
@@ -111,7 +113,7 @@ class Row:
     round: int
     x: np.ndarray  # every node; nodes not heard from keep their last value (NaN before any)
     nodes: int  # how many nodes' states of this round arrived
-    first: float  # wall time the round's first state arrived
+    first: float  # when the round's first state reached the router (monotonic s)
 
 
 class Rounds:
@@ -124,18 +126,23 @@ class Rounds:
         self.next = 0
         self.late = 0  # states that arrived after their round was emitted
 
-    def add(self, i: int, k: int, x: float, now: float) -> None:
+    def add(self, i: int, k: int, x: float, now: float, arrived: float | None = None) -> None:
+        """Node i's state of round k, taken in at ``now``; it reached the router
+        at ``arrived`` (default ``now``). Both on the monotonic clock."""
         p = self._pending.get(k)
         if p is None:
             if k < self.next:
                 self.late += 1
                 return
-            p = self._pending[k] = _Pending(np.full(self.n, np.nan), now)
+            p = self._pending[k] = _Pending(np.full(self.n, np.nan), now, now if arrived is None else arrived)
         p.x[i] = x
         p.count += 1
 
-    def add_many(self, nodes: np.ndarray, rounds: np.ndarray, x: np.ndarray, now: float) -> None:
+    def add_many(
+        self, nodes: np.ndarray, rounds: np.ndarray, x: np.ndarray, now: float, arrived: float | None = None
+    ) -> None:
         """``add`` for many states at once (same result, in one pass per round)."""
+        arrived = now if arrived is None else arrived
         lo, hi = int(rounds.min()), int(rounds.max())
         for k in range(lo, hi + 1) if hi - lo < 64 else np.unique(rounds).tolist():
             m = rounds == k if lo != hi else slice(None)
@@ -147,7 +154,7 @@ class Rounds:
                 if k < self.next:
                     self.late += count
                     continue
-                p = self._pending[k] = _Pending(np.full(self.n, np.nan), now)
+                p = self._pending[k] = _Pending(np.full(self.n, np.nan), now, arrived)
             p.x[nodes[m]] = x[m]
             p.count += count
 
@@ -168,7 +175,7 @@ class Rounds:
             del self._pending[self.next]
             x = np.where(np.isnan(p.x), self._last, p.x)
             self._last = x
-            out.append(Row(self.next, x, p.count, p.first))
+            out.append(Row(self.next, x, p.count, p.arrived))
             self.next += 1
         return out
 

@@ -38,7 +38,9 @@ from recorder.stream import LiveView, RerunStream, Sinks, has_display
 
 #: Samples buffered between Zenoh and this loop; when full, Zenoh pushes back
 #: on the publishers (reliable, blocking congestion control) instead of dropping.
-QUEUE = 1 << 16
+#: Small, with a small socket buffer (``RCVBUF``): what waits here is lag.
+QUEUE = 1 << 12
+RCVBUF = 64 * 1024
 #: Samples taken off the queue at a time (see ``_take``).
 BATCH = 1024
 
@@ -128,7 +130,7 @@ def sinks_from(args: argparse.Namespace, default_rrd: Path | None) -> Sinks | No
 
 def open_session(endpoint: str, timeout: float) -> zenoh.Session:
     """A client session on the run's router (the agents' helper, retrying)."""
-    return net.open_client(endpoint, timeout)
+    return net.open_client(endpoint, timeout, rcvbuf=RCVBUF)
 
 
 def query_json(session: zenoh.Session, key: str, timeout: float) -> list[Any]:
@@ -206,10 +208,19 @@ class Recorder:
                 f"{key.split('/', 2)[-1]}: {json.dumps(obj)}",
             )
 
-    def on_samples(self, keys_: list[str], payloads: list[bytes], recv_ns: int, now: float) -> None:
+    def on_samples(
+        self,
+        keys_: list[str],
+        payloads: list[bytes],
+        recv_ns: int,
+        now: float,
+        arrived: float | None = None,
+    ) -> None:
         """Samples as received, in order; a stretch of well-formed states goes
-        in one pass (``dbmc.wire.decode_many``), anything else one by one."""
-        self.last_message = now
+        in one pass (``dbmc.wire.decode_many``), anything else one by one.
+        ``now``: when they were taken in; ``arrived``: when they reached the
+        router (``arrival``), for the rerun lag (default ``now``)."""
+        self.last_message = time.monotonic()
         if self.cpu_first is None:
             self.cpu_first = time.process_time()
         idx = [self.key_index.get(k, -1) for k in keys_]
@@ -222,26 +233,34 @@ class Recorder:
             end = j + 1
             while end < n and idx[end] >= 0:
                 end += 1
-            self._state_run(keys_[j:end], idx[j:end], payloads[j:end], recv_ns, now)
+            self._state_run(keys_[j:end], idx[j:end], payloads[j:end], recv_ns, now, arrived)
             j = end
         self.cpu_last = time.process_time()
 
     def _state_run(
-        self, keys_: list[str], idx: list[int], payloads: list[bytes], recv_ns: int, now: float
+        self,
+        keys_: list[str],
+        idx: list[int],
+        payloads: list[bytes],
+        recv_ns: int,
+        now: float,
+        arrived: float | None,
     ) -> None:
         rec = batch.decode(payloads)
         nodes = np.array(idx, dtype=np.int64)
         if rec is None or not np.array_equal(rec["node"], nodes):
             for key, payload in zip(keys_, payloads, strict=True):
-                self.on_state(key, payload, recv_ns, now)
+                self.on_state(key, payload, recv_ns, now, arrived)
             return
         r, x = rec["round"].astype(np.int64), rec["x"]
         e = self.live.truths.errors(r, nodes, x)
         self.log.states(keys_, self.ids, nodes, recv_ns, r, rec["t"], x, rec["epoch"], e)
-        self.rounds.add_many(nodes, r, x, now)
+        self.rounds.add_many(nodes, r, x, now, arrived)
         self.states += len(idx)
 
-    def on_state(self, key: str, payload: bytes, recv_ns: int, now: float) -> None:
+    def on_state(
+        self, key: str, payload: bytes, recv_ns: int, now: float, arrived: float | None = None
+    ) -> None:
         try:
             s = wire.decode(payload)
         except wire.WireError as exc:
@@ -256,7 +275,7 @@ class Recorder:
         ts = self.live.truths.at(s.round)
         e = None if ts is None else s.x - ts.values[i]
         self.log.state(key, self.ids[i], i, recv_ns, s.round, s.t, s.x, s.epoch, e)
-        self.rounds.add(i, s.round, s.x, now)
+        self.rounds.add(i, s.round, s.x, now, arrived)
         self.states += 1
 
     def bad(self, key: str, payload: bytes, recv_ns: int, why: str) -> None:
@@ -417,7 +436,8 @@ def _take(sub: Any, rec: Recorder) -> int:
 
     Taking them off the queue in a burst, then handling them, wakes a
     publisher blocked on the full queue once a burst instead of once a
-    message; the samples of a burst share one receive time."""
+    message; the samples of a burst share one receive time (log time) and one
+    arrival time (the first's, for the rerun lag)."""
     samples = []
     while len(samples) < BATCH:
         sample = sub.try_recv()
@@ -427,8 +447,20 @@ def _take(sub: Any, rec: Recorder) -> int:
     if samples:
         keys_ = [str(sample.key_expr) for sample in samples]
         payloads = [sample.payload.to_bytes() for sample in samples]
-        rec.on_samples(keys_, payloads, time.time_ns(), time.monotonic())
+        rec.on_samples(keys_, payloads, time.time_ns(), time.monotonic(), arrival(samples[0]))
     return len(samples)
+
+
+def arrival(sample: zenoh.Sample) -> float:
+    """When ``sample`` reached the router, on this process's monotonic clock: a
+    Zenoh router stamps every sample it forwards (its wall clock; the same
+    clock when router and recorder share a machine). What waited in queues
+    since then counts in the rerun lag. Without a stamp: now."""
+    now = time.monotonic()
+    ts = sample.timestamp
+    if ts is None:
+        return now
+    return now - max(0.0, time.time() - ts.get_time().timestamp())
 
 
 def _report(out: Path, sinks: Sinks | None, c: dict[str, Any]) -> None:

@@ -16,7 +16,7 @@ Entities (timelines ``sim``, a duration in sim seconds, and ``round``):
     graph/edges           LineStrips2D (static): the graph's edges
     graph/sources         Points2D: the current source set
     events                TextLog: source changes, perturbations, settle times, stop
-    recorder/lag          Scalars: wall seconds from a round's first state to its logging
+    recorder/lag          Scalars: wall seconds from a round's first state reaching the router to its logging
 """
 
 from __future__ import annotations

@@ -517,3 +517,24 @@ def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path)
     assert rows_many == rows_one
     decoded = [json.loads(d) for t, d, *_ in one if "/state/" in t]
     assert any(d["e"] is None for d in decoded) and any(d["e"] is not None for d in decoded)
+
+
+def test_arrival_is_when_the_router_stamped_the_sample(router: tuple[zenoh.Session, str]) -> None:
+    """The rerun lag counts from the router's stamp: a sample left in the
+    queue for a while arrived that long ago."""
+    from recorder.record import arrival
+
+    _, endpoint = router
+    with net.open_client(endpoint, 10) as pub_s, net.open_client(endpoint, 10) as sub_s:
+        sub = sub_s.declare_subscriber("lagtest/x", zenoh.handlers.FifoChannel(16))
+        time.sleep(0.5)  # the subscription reaches the router
+        pub_s.put("lagtest/x", b"1")
+        deadline = time.monotonic() + 10
+        sample = sub.try_recv()
+        while sample is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+            sample = sub.try_recv()
+        assert sample is not None and sample.timestamp is not None
+        time.sleep(0.4)  # left in the queue
+        waited = time.monotonic() - arrival(sample)
+        assert 0.35 <= waited < 5.0
