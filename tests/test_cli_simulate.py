@@ -154,3 +154,23 @@ def test_bad_scenarios_through_the_cli(tmp_path: Path, content: str, suffix: str
 def test_missing_file_and_in_process_entry(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["simulate", "/nonexistent/x.toml"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback() -> None:
+    """``dbmc analyze ... | head``: the pipe closes before dbmc writes."""
+    import subprocess
+    import sys
+
+    from tests.helpers import ENV
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dbmc_cli", "analyze", "--nodes", "200"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=ENV,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # before the interpreter has even started: every write fails
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141
+    assert "Traceback" not in err and "BrokenPipe" not in err
