@@ -92,7 +92,8 @@ def theory_settle_bound(res: Result) -> float | None:
     return None
 
 
-def _fmt(v: Any, digits: int = 6) -> str:
+def fmt(v: Any, digits: int = 6) -> str:
+    """A value for the text reports: None as -, floats to ``digits`` significant digits."""
     if v is None:
         return "-"
     if isinstance(v, float):
@@ -103,15 +104,15 @@ def _fmt(v: Any, digits: int = 6) -> str:
 def print_summary(s: dict[str, Any]) -> None:
     rows = [
         ("scenario", s["scenario"]),
-        ("protocol", ", ".join(f"{k}={_fmt(v, 12)}" for k, v in s["protocol"].items())),
+        ("protocol", ", ".join(f"{k}={fmt(v, 12)}" for k, v in s["protocol"].items())),
         ("n", s["n"]),
         ("|E|", s["edges"]),
         ("D(G)", s["diameter"]),
         ("zeta", "-" if s["zeta"] is None else f"{s['zeta']:.12g}"),
         ("expISS window", f"(1, {s['gain_window'][1]:.12g})"),
-        ("duration / dt / rounds", f"{_fmt(s['duration'])} / {_fmt(s['dt'])} / {s['rounds']}"),
+        ("duration / dt / rounds", f"{fmt(s['duration'])} / {fmt(s['dt'])} / {s['rounds']}"),
         ("e_max(0)", s["e_max0"]),
-        (f"settle time (band {_fmt(s['band'])})", s["settle_time"]),
+        (f"settle time (band {fmt(s['band'])})", s["settle_time"]),
         ("theorem's settle bound", s["settle_bound"]),
         ("final max |e|", s["final_max_abs_error"]),
     ]
@@ -120,18 +121,18 @@ def print_summary(s: dict[str, Any]) -> None:
     for i, seg in enumerate(s["segments"][1:], start=1):
         rows.append(
             (
-                f"segment {i} from t={_fmt(seg['start'])}",
-                f"sources {','.join(seg['sources'])}, recovery {_fmt(seg['recovery'])}",
+                f"segment {i} from t={fmt(seg['start'])}",
+                f"sources {','.join(seg['sources'])}, recovery {fmt(seg['recovery'])}",
             )
         )
     width = max(len(r[0]) for r in rows)
     for k, v in rows:
-        print(f"  {k:<{width}}  {_fmt(v)}")
+        print(f"  {k:<{width}}  {fmt(v)}")
     print(f"  theorem checks: {s['checks_passed']} passed, {s['checks_failed']} failed")
     for c in s["checks"]:
         mark = {True: "PASS", False: "FAIL", None: "n/a "}[c["passed"]]
         nums = (
-            f"measured {_fmt(c['measured'], 10)}, bound {_fmt(c['bound'], 10)}"
+            f"measured {fmt(c['measured'], 10)}, bound {fmt(c['bound'], 10)}"
             if c["measured"] is not None
             else ""
         )

@@ -120,14 +120,6 @@ def summarize(rec: Recording) -> dict[str, Any]:
     return out
 
 
-def _fmt(v: Any) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return str(v)
-
-
 def print_info(s: dict[str, Any]) -> None:
     r = s["recording"]
     st = s["states"]
@@ -136,14 +128,14 @@ def print_info(s: dict[str, Any]) -> None:
     if r["reason"]:
         print(f"  stopped by          {r['reason']}")
     print(
-        f"  wall duration       {_fmt(r['wall_duration_s'])} s, {r['file_bytes']} bytes "
-        f"({_fmt(r['bytes_per_state'])} per state)"
+        f"  wall duration       {report.fmt(r['wall_duration_s'])} s, {r['file_bytes']} bytes "
+        f"({report.fmt(r['bytes_per_state'])} per state)"
     )
     print(f"  nodes / edges       {s['n']} / {s['edges']}   clock {s['clock']}")
     lost = "unknown (no ctrl/stop recorded)" if st["lost"] is None else st["lost"]
     print(
-        f"  states              {st['recorded']} recorded, published {_fmt(st['published'])}, lost {lost}, "
-        f"malformed {st['malformed']}"
+        f"  states              {st['recorded']} recorded, published {report.fmt(st['published'])}, "
+        f"lost {lost}, malformed {st['malformed']}"
     )
     print(
         f"  rounds              {st['rounds_recorded']} of {s['rounds_planned'] + 1} recorded; "
