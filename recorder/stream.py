@@ -76,6 +76,22 @@ def rerun_cli() -> str:
     return found
 
 
+def web_viewer_cmd(grpc_port: int, web_port: int, *files: str) -> list[str]:
+    """The rerun CLI serving the web viewer on loopback (the SDK's web server
+    would bind every interface), optionally on ``files``."""
+    return [
+        rerun_cli(),
+        "--serve-web",
+        "--bind",
+        "127.0.0.1",
+        "--port",
+        str(grpc_port),
+        "--web-viewer-port",
+        str(web_port),
+        *files,
+    ]
+
+
 def wait_port(port: int, proc: subprocess.Popen[bytes], timeout: float, what: str) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -159,19 +175,11 @@ class RerunStream:
             rr.spawn(port=s.grpc_port, connect=False)
             out.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{s.grpc_port}/proxy"))
         if s.serve_web:
-            # The CLI server binds loopback; the SDK's web server would bind every interface.
-            cmd = [
-                rerun_cli(),
-                "--serve-web",
-                "--bind",
-                "127.0.0.1",
-                "--port",
-                str(s.grpc_port),
-                "--web-viewer-port",
-                str(s.web_port),
-            ]
             self._viewer = subprocess.Popen(
-                cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+                web_viewer_cmd(s.grpc_port, s.web_port),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,
             )
             wait_port(s.grpc_port, self._viewer, 15.0, "the rerun web viewer server")
             wait_port(s.web_port, self._viewer, 15.0, "the rerun web viewer server")

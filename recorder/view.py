@@ -16,7 +16,7 @@ from pathlib import Path
 
 from dbmc.errors import DbmcError
 from recorder import replay
-from recorder.stream import has_display, rerun_cli, wait_port
+from recorder.stream import has_display, rerun_cli, wait_port, web_viewer_cmd
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,19 +64,10 @@ def view(args: argparse.Namespace) -> int:
             f"{path} is not a readable .rrd file (rerun rrd verify failed); re-create it with "
             f"dbmc replay RUN.mcap --rrd {path}"
         )
-    cmd = [rerun_cli(), str(path)]
     if args.serve_web:
-        cmd = [
-            rerun_cli(),
-            "--serve-web",
-            "--bind",
-            "127.0.0.1",
-            "--port",
-            str(args.grpc_port),
-            "--web-viewer-port",
-            str(args.web_port),
-            str(path),
-        ]
+        cmd = web_viewer_cmd(args.grpc_port, args.web_port, str(path))
+    else:
+        cmd = [rerun_cli(), str(path)]
     proc = subprocess.Popen(cmd, start_new_session=True)
     try:
         if args.serve_web:
