@@ -9,6 +9,7 @@ viewer with the recorder's entities and blueprint. Without a display,
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import subprocess
 import sys
@@ -69,6 +70,7 @@ def view(args: argparse.Namespace) -> int:
     else:
         cmd = [rerun_cli(), str(path)]
     proc = subprocess.Popen(cmd, start_new_session=True)
+    old_term = signal.signal(signal.SIGTERM, _interrupt)
     try:
         if args.serve_web:
             wait_port(args.web_port, proc, 15.0, "the rerun web viewer server")
@@ -81,6 +83,12 @@ def view(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         return 0
     finally:
+        signal.signal(signal.SIGTERM, old_term)
         if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
+            os.killpg(proc.pid, signal.SIGTERM)  # the rerun launcher and the viewer it runs
             proc.wait(timeout=10)
+
+
+def _interrupt(_signum: int, _frame: object) -> None:
+    """SIGTERM ends ``dbmc view`` as Ctrl-C does: the viewer goes with it."""
+    raise KeyboardInterrupt

@@ -538,3 +538,26 @@ def test_arrival_is_when_the_router_stamped_the_sample(router: tuple[zenoh.Sessi
         time.sleep(0.4)  # left in the queue
         waited = time.monotonic() - arrival(sample)
         assert 0.35 <= waited < 5.0
+
+
+def test_view_stopped_by_sigterm_takes_its_viewer_along(recorded: dict[str, Any], procs: Procs) -> None:
+    import psutil
+
+    from tests.test_swarm_faults import wait_gone
+
+    web, grpc = net.free_port(), net.free_port()
+    vp = procs.start(
+        "-m", "dbmc_cli", "view", str(recorded["rrd"]), "--serve-web", "--web-port", str(web),
+        "--grpc-port", str(grpc),
+    )  # fmt: skip
+    assert vp.stderr is not None
+    deadline = time.monotonic() + 60
+    line = ""
+    while "web viewer at" not in line:
+        assert time.monotonic() < deadline and vp.poll() is None, line
+        line = vp.stderr.readline()
+    viewers = [c.pid for c in psutil.Process(vp.pid).children(recursive=True)]
+    assert viewers, "the rerun viewer runs as a child of dbmc view"
+    vp.send_signal(signal.SIGTERM)
+    vp.communicate(timeout=30)
+    assert wait_gone(viewers) == []
