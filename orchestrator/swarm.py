@@ -211,6 +211,9 @@ class Swarm:
         self.recorder_err: IO[bytes] | None = None
         self.endpoint = ""
         self.run_s = 0.0
+        self.recorder_lapses: list[tuple[int, float]] = []  # (round, seconds) our recorder's token was away
+        self.recorder_down: tuple[int, float] | None = None  # (round, when) it went, while away
+        self.stop_sent: bytes | None = None  # ctrl/stop as published, for a recorder that missed it
 
     # -- Zenoh callbacks: enqueue only --------------------------------------
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -570,6 +573,7 @@ class Swarm:
                 self.malformed_stats += 1
         elif kind == "recorder":
             self.recorder_up = name == "up"
+            self._recorder_token(self.recorder_up)
 
     def _check_hosts(self, started: bool) -> None:
         """Fail, naming the host, if one died (exit code, or its tokens gone
@@ -671,8 +675,41 @@ class Swarm:
             return
         raise SwarmFailed(f"{what}; run with --recorder-optional to go on without it, or --restart-recorder")
 
+    def _recorder_token(self, up: bool) -> None:
+        """Our recorder's token went or came back during the run: a lapse is
+        a stall (the router cuts off a reader that stopped for
+        ``net.ROUTER_BLOCK_CLOSE_US``) or its link's loss, and what was sent
+        meanwhile is not in the file. Back after ctrl/stop went out, it missed
+        that: sent again, so it finishes now rather than when reaped."""
+        if self.recorder is None or not hasattr(self, "_t_start"):
+            return
+        now = time.monotonic()
+        if not up:
+            if self.recorder_down is None and self.recorder.poll() is None:
+                self.recorder_down = (self.collector.next, now)
+            return
+        if self.recorder_down is not None:
+            k, since = self.recorder_down
+            self.recorder_lapses.append((k, now - since))
+            self.recorder_down = None
+            if self.stop_sent is not None:
+                self.pub_stop.put(self.stop_sent)
+
+    def _recorder_lapse_text(self) -> str:
+        """Our recorder's token lapses, for the messages about its states."""
+        if not self.recorder_lapses:
+            return ""
+        shown = ", ".join(f"at round {k} (back after {s:.2f} s)" for k, s in self.recorder_lapses[:3])
+        more = f" and {len(self.recorder_lapses) - 3} more" if len(self.recorder_lapses) > 3 else ""
+        return (
+            f"; its link to the router was cut {shown}{more}: it stalled (the router cuts off a "
+            f"reader that stops for {net.ROUTER_BLOCK_CLOSE_US / 1e6:g} s), or the router went away"
+        )
+
     def _recorder_gone_text(self, exited: bool) -> str:
         how = exit_text(self.recorder.returncode) if exited and self.recorder else "lost its token"
+        if not exited and self.recorder is not None:
+            how += " while its process was running (stalled, or cut off from the router)"
         name = f"the recorder ({self.opts.record})" if self.opts.record else "the external recorder"
         text = f"{name} {how} during the run, at round {self.collector.next}"
         recorded = self._recorded_states()
@@ -699,7 +736,10 @@ class Swarm:
 
     def _recorder_failed(self) -> bool:
         """Our recorder ended badly or lost states (a stall), with nothing to excuse it."""
-        if self.recorder is None or self.opts.recorder_optional or not self.recorder_watched:
+        if self.recorder is None:
+            return False
+        if self.opts.recorder_optional or not self.recorder_watched:
+            self._note_recorder_shortfall()
             return False
         if self.recorder.poll() != 0:
             return True
@@ -714,6 +754,16 @@ class Swarm:
             return False
         return True
 
+    def _note_recorder_shortfall(self) -> None:
+        """``recorder_optional``: the states our recording lacks, noted, not fatal."""
+        recorded = self._recorded_states()
+        if recorded is not None and recorded < self.published:
+            self.notes.append(
+                f"the recorder ({self.opts.record}) holds {recorded} of the {self.published} states "
+                f"published ({self.published - recorded} lost){self._recorder_lapse_text()}; "
+                f"the run went on (--recorder-optional)"
+            )
+
     def _recorder_failure(self) -> str:
         assert self.recorder is not None
         recorded = self._recorded_states() or 0
@@ -722,7 +772,8 @@ class Swarm:
         how = exit_text(code) if code else "finished"
         return (
             f"{name} {how} with {recorded} of the {self.published} states published "
-            f"({max(0, self.published - recorded)} lost); run with --recorder-optional to accept that; "
+            f"({max(0, self.published - recorded)} lost){self._recorder_lapse_text()}; "
+            f"run with --recorder-optional to accept that; "
             f"its report:\n{tail(self.recorder_err, 4)}"
         )
     def _host_died(self, h: str, why: str, since: float) -> None:
@@ -814,7 +865,8 @@ class Swarm:
 
     def _stop(self, reason: str) -> None:
         self.published = self._published()
-        self.pub_stop.put(Stop(reason, self.published).encode())
+        self.stop_sent = Stop(reason, self.published).encode()
+        self.pub_stop.put(self.stop_sent)
 
     def _wait_hosts(self, timeout: float) -> None:
         """The hosts leave on ctrl/stop; any still there after ``timeout`` is reaped."""
@@ -825,10 +877,13 @@ class Swarm:
                     hp.proc.wait(max(0.0, deadline - time.monotonic()))
 
     def _wait_recorder(self, timeout: float = 60.0) -> None:
+        """Until our recorder exits (or ``timeout``), still watching its token
+        (``_recorder_token``: ctrl/stop again for one that missed it)."""
         if self.recorder is None:
             return
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            self.recorder.wait(timeout)
+        deadline = time.monotonic() + timeout
+        while self.recorder.poll() is None and time.monotonic() < deadline:
+            self._pump_ctrl(0.1)
 
     def _states_from_recording(self, result: Result) -> Result:
         """``result`` with the recorded rounds' states (and x(0)) read from our

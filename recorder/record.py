@@ -14,7 +14,8 @@
 5. Watch the orchestrator's token (``ctrl/orchestrator``): gone while the
    router is there, the run is over (reason ``orchestrator lost``); a router
    that went away and came back within ``--router-window`` is a gap, written
-   as ``recorder/gap`` (wall times, seconds).
+   as ``recorder/gap`` (wall times, seconds); with no window (the router is
+   the orchestrator's own) a link back within ``RELINK_S`` goes on.
 6. On ``ctrl/stop`` keep going until as many states were written as the agents
    published, or every node's last round is in (or ``--drain-timeout``; the
    shortfall is recorded as loss); on
@@ -51,6 +52,11 @@ from recorder.writer import WRITERS
 
 #: The orchestrator's token gone this long while the router is there: it is gone.
 ORCHESTRATOR_GRACE_S = 1.5
+#: With ``--router-window 0`` (the router is the orchestrator's own) the
+#: router gone this long is the orchestrator gone: a link the router closed
+#: (it cuts off a reader that stopped, e.g. a recorder stalled for a second)
+#: reconnects well within it (measured: 20 ms), and the recording goes on.
+RELINK_S = 1.0
 
 #: Where ``--foxglove`` without a value serves: loopback, Foxglove's usual port.
 FOXGLOVE_DEFAULT = "127.0.0.1:8765"
@@ -70,6 +76,13 @@ REJECT_CAP = 1000
 #: node cannot be a genuine one: in lockstep a node runs at most (hops × (delay
 #: + 1)) rounds ahead of another, in realtime all tick on one clock.
 AHEAD = 1024
+#: For this long after the recorder's link to the router came back (the
+#: orchestrator's token seen gone and back: the router cut off a recorder that
+#: had stopped reading, or went away itself), one state may be any number of
+#: rounds ahead: the states sent meanwhile are gone, and the swarm went on
+#: without it. Without this, a gap of more than ``AHEAD`` rounds would refuse
+#: every later state.
+RESYNC_S = 2.0
 
 
 def max_payload(n: int) -> int:
@@ -324,6 +337,7 @@ class Recorder:
         self.max_payload = max_payload(self.n)
         self.last = np.full(self.n, -1, dtype=np.int64)  # newest round accepted per node
         self.newest = -1  # newest round accepted from any node
+        self.relinked_at: float | None = None  # when the link came back (``RESYNC_S``), set by the watch
         self.states = 0
         self.malformed = 0  # rejected messages, of every reason
         self.rejected: dict[str, int] = {}
@@ -440,10 +454,12 @@ class Recorder:
             self.bad(key, payload, recv_ns, exc.reason, str(exc))
             return
         i = s.node
-        refused = self.refuse(key, i, s.round)
+        refused = self.refuse(key, i, s.round, now)
         if refused is not None:
             self.bad(key, payload, recv_ns, *refused)
             return
+        if s.round > self.newest + AHEAD:
+            self.relinked_at = None  # the newest round is known again
         self.last[i] = s.round
         self.newest = max(self.newest, s.round)
         ts = self.live.truths.at(s.round)
@@ -454,14 +470,16 @@ class Recorder:
         self.rounds.add(i, s.round, s.x, now, arrived)
         self.states += 1
 
-    def refuse(self, key: str, i: int, k: int) -> tuple[str, str] | None:
+    def refuse(self, key: str, i: int, k: int, now: float) -> tuple[str, str] | None:
         """Why a well-formed state of node index ``i``, round ``k``, on ``key``
-        cannot belong to the run (reason, explanation), or None."""
+        cannot belong to the run (reason, explanation), or None; ``now``:
+        when it was taken in (``RESYNC_S``)."""
         if self.key_index.get(key) != i:
             return "index_mismatch", f"payload's node index {i} is not node {keys.node_of_state_key(key)!r}"
         if k > self.rounds_planned:
             return "beyond_run", f"round {k} > the run's last round {self.rounds_planned}"
-        if k > self.newest + AHEAD:
+        resyncing = self.relinked_at is not None and now - self.relinked_at < RESYNC_S
+        if k > self.newest + AHEAD and not resyncing:
             return "far_ahead", f"round {k} > {AHEAD} rounds beyond the newest seen ({self.newest})"
         if k <= self.last[i]:
             return "duplicate", f"round {k} after round {self.last[i]} of this node (a second publisher?)"
@@ -607,6 +625,7 @@ def _record(
     log.message(keys.recorder(run, "topology"), now_ns, graph_mod.to_message(describe))
     stream = RerunStream(sinks, run, describe) if sinks is not None else None
     rec = Recorder(run, describe, log, LiveView(describe, stream, args.period, args.max_wait), orchestrator)
+    watch.recorder = rec
     ok = False
     token = None
     try:
@@ -650,13 +669,22 @@ class OrchestratorWatch:
     def __init__(self, session: zenoh.Session, window: float) -> None:
         self.session, self.window = session, window
         self.changes: list[tuple[bool, float, int]] = []  # (up, monotonic, wall ns)
+        self.recorder: Recorder | None = None  # told when the link came back (``RESYNC_S``)
+        self.seen_down = False
         self.gone: float | None = None
         self.gone_ns = 0
         self.router_back: float | None = None
         self.outage = False
 
     def on_token(self, sample: zenoh.Sample) -> None:
-        self.changes.append((sample.kind == zenoh.SampleKind.PUT, time.monotonic(), time.time_ns()))
+        """Noted for ``check``; the token back after it went (the link came
+        back) re-bases the recorder's far-ahead rule at once, on this thread,
+        before the states sent since are taken in."""
+        up, now = sample.kind == zenoh.SampleKind.PUT, time.monotonic()
+        if up and self.seen_down and self.recorder is not None:
+            self.recorder.relinked_at = now
+        self.seen_down = not up
+        self.changes.append((up, now, time.time_ns()))
 
     def check(self, rec: Recorder, now: float) -> str | None:
         """Why the recording ends (None: it goes on)."""
@@ -678,7 +706,7 @@ class OrchestratorWatch:
                 self.router_back = now
             return "orchestrator lost" if now - self.router_back > ORCHESTRATOR_GRACE_S else None
         self.outage, self.router_back = True, None
-        if now - self.gone < self.window:
+        if now - self.gone < (self.window or RELINK_S):
             return None
         if self.window == 0:
             return "orchestrator lost"
