@@ -637,7 +637,10 @@ class Swarm:
     def _check_recorder(self, now: float) -> None:
         """The recorder lost (its process ended, or its token vanished while
         the router is there): fail naming it and the states lost, go on
-        without it (``recorder_optional``) or start a new one (``restart_recorder``)."""
+        without it (``recorder_optional``) or start a new one (``restart_recorder``).
+        Our own recorder's token gone while its process runs is a stall (or
+        a cut link, ``_recorder_token``): it reconnects by itself, and its
+        states are judged when it has finished (``_recorder_failed``)."""
         o = self.opts
         if not self.recorder_watched or (o.record is None and not o.external_recorder):
             return
@@ -646,6 +649,8 @@ class Swarm:
         exited = self.recorder is not None and self.recorder.poll() is not None
         if self.recorder_up and not exited:
             self.recorder_lost_at = None
+            return
+        if not exited and self.recorder_down is not None:
             return
         if self.recorder_lost_at is None:
             self.recorder_lost_at = now
@@ -661,7 +666,7 @@ class Swarm:
                 writer = o.recorder_args.index("--writer") if "--writer" in o.recorder_args else None
                 keep = [] if writer is None else o.recorder_args[writer : writer + 2]
                 self._spawn_recorder(["--no-rerun", "--force", *keep])
-                self.recorder_lost_at = now
+                self.recorder_lost_at, self.recorder_down = now, None
             elif now - self.recorder_lost_at > o.startup_timeout:
                 raise SwarmFailed(
                     f"the restarted recorder showed no token on {keys.recorder_alive(self.run_id)} within "
@@ -697,10 +702,13 @@ class Swarm:
 
     def _recorder_lapse_text(self) -> str:
         """Our recorder's token lapses, for the messages about its states."""
-        if not self.recorder_lapses:
+        cuts = [f"at round {k} (back after {s:.2f} s)" for k, s in self.recorder_lapses]
+        if self.recorder_down is not None and self.recorder is not None and self.recorder.poll() is None:
+            cuts.append(f"at round {self.recorder_down[0]} (not back)")
+        if not cuts:
             return ""
-        shown = ", ".join(f"at round {k} (back after {s:.2f} s)" for k, s in self.recorder_lapses[:3])
-        more = f" and {len(self.recorder_lapses) - 3} more" if len(self.recorder_lapses) > 3 else ""
+        shown = ", ".join(cuts[:3])
+        more = f" and {len(cuts) - 3} more" if len(cuts) > 3 else ""
         return (
             f"; its link to the router was cut {shown}{more}: it stalled (the router cuts off a "
             f"reader that stops for {net.ROUTER_BLOCK_CLOSE_US / 1e6:g} s), or the router went away"
@@ -708,8 +716,6 @@ class Swarm:
 
     def _recorder_gone_text(self, exited: bool) -> str:
         how = exit_text(self.recorder.returncode) if exited and self.recorder else "lost its token"
-        if not exited and self.recorder is not None:
-            how += " while its process was running (stalled, or cut off from the router)"
         name = f"the recorder ({self.opts.record})" if self.opts.record else "the external recorder"
         text = f"{name} {how} during the run, at round {self.collector.next}"
         recorded = self._recorded_states()
@@ -769,7 +775,8 @@ class Swarm:
         recorded = self._recorded_states() or 0
         name = f"the recorder ({self.opts.record})"
         code = self.recorder.poll()
-        how = exit_text(code) if code else "finished"
+        unfinished = "had not finished 60 s after ctrl/stop"
+        how = exit_text(code) if code else "finished" if code == 0 else unfinished
         return (
             f"{name} {how} with {recorded} of the {self.published} states published "
             f"({max(0, self.published - recorded)} lost){self._recorder_lapse_text()}; "

@@ -301,3 +301,79 @@ def test_recorder_optional_the_run_goes_on(tmp_path: Path, swarm_procs: list, ro
     assert doc["summary"]["rounds"] == 400
     noted = [n for n in doc["notes"] if "was killed by SIGKILL" in n and "--recorder-optional" in n]
     assert noted, doc["notes"]
+
+
+#: Rounds the swarm goes on while the recorder is stopped: past every queue
+#: between the router and it (its 4096-sample channel and two socket buffers,
+#: about 250 rounds of this swarm), so states are lost for sure, and more than
+#: the recorder's far-ahead bound (``recorder.record.AHEAD``) beyond the last
+#: round it had, so it must know to take the states that come after the cut.
+STALL_ROUNDS = 1200
+
+
+def stall_recorder(p: subprocess.Popen[bytes], rounds: Rounds) -> None:
+    """SIGSTOP our recorder until the swarm is STALL_ROUNDS rounds on (the
+    router cuts it off rather than hold the run), then SIGCONT."""
+    (rec,) = children(p, "recorder")
+    k = rounds.newest
+    rec.send_signal(signal.SIGSTOP)
+    try:
+        rounds.wait(k + STALL_ROUNDS, timeout=30.0)
+    finally:
+        rec.send_signal(signal.SIGCONT)
+
+
+def stalled_run(tmp: Path, procs: list, opened: list, run: str, *extra: str) -> tuple[int, dict, str, Path]:
+    """A lockstep run whose recorder stalls at round 100: (exit code, --json, stderr, recording)."""
+    ep, out = listen(), tmp / f"{run}.mcap"
+    p = launch(procs, str(write(tmp, "lockstep", 20.0)), "--run-id", run, "--listen", ep,
+               "--record", str(out), "--rrd", str(tmp / f"{run}.rrd"), "--json", *extra)
+    r = watch(opened, ep, run)
+    r.wait(100)
+    stall_recorder(p, r)
+    stdout, err = p.communicate(timeout=120)
+    return p.returncode, json.loads(stdout), err.decode(), out
+
+
+def check_recording_after_stall(out: Path, recorded: int, published: int) -> None:
+    """The counts add up, and after the cut the recorder took states again:
+    every node's last round is in, and every recorded state is the reference's."""
+    s = info(out)
+    st = s["states"]
+    assert st["published"] == published == 30 * 2001 and st["recorded"] == recorded
+    assert st["lost"] == published - recorded > 0 and st["rejected"] == {}  # no genuine state refused
+    assert s["recording"]["finished"] and s["recording"]["reason"] == "done"
+    sc = scenario.from_dict(tomllib.loads((out.parent / "lockstep.toml").read_text()))
+    prep = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    x = recorded_states(out, prep.topo.n, prep.rounds)
+    held = ~np.isnan(x)
+    assert held.sum() == recorded and held[-1].all()
+    np.testing.assert_array_equal(x[held], reference_feed(prep, out.stem).x[held])
+
+
+def test_recorder_stalled_fails_the_run_with_the_states_lost(
+    tmp_path: Path, swarm_procs: list, rounds_of: list
+) -> None:
+    code, doc, err, out = stalled_run(tmp_path, swarm_procs, rounds_of, "rstall")
+    assert code == 1, err
+    m = re.search(r"the recorder \(\S+\) finished with (\d+) of the (\d+) states published \((\d+) lost\); "
+                  r"its link to the router was cut at round \d+", err)
+    assert m, err
+    recorded, published, lost = int(m[1]), int(m[2]), int(m[3])
+    assert lost == published - recorded and doc["published"] == published
+    assert doc["summary"]["rounds"] == 2000  # the run itself went on: the router cut the recorder off
+    check_recording_after_stall(out, recorded, published)
+
+
+def test_recorder_stalled_optional_notes_the_states_lost(
+    tmp_path: Path, swarm_procs: list, rounds_of: list
+) -> None:
+    code, doc, err, out = stalled_run(tmp_path, swarm_procs, rounds_of, "rstallopt", "--recorder-optional")
+    assert code == 0, err
+    (note,) = [n for n in doc["notes"] if "--recorder-optional" in n]
+    m = re.search(r"the recorder \(\S+\) holds (\d+) of the (\d+) states published \((\d+) lost\); "
+                  r"its link to the router was cut", note)
+    assert m, note
+    recorded, published, lost = int(m[1]), int(m[2]), int(m[3])
+    assert lost == published - recorded and doc["published"] == published
+    check_recording_after_stall(out, recorded, published)
