@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
+import secrets
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import pytest
 
-from tests.helpers import kill_family
+from tests.helpers import kill_family, kill_runs
 
 os.environ.setdefault("CI", "true")
 
@@ -27,6 +28,25 @@ def swarm_procs() -> Iterator[list[subprocess.Popen[bytes]]]:
     finally:
         for proc in procs:
             kill_family(proc)
+
+
+@pytest.fixture
+def swarm_run() -> Iterator[Callable[[str], str]]:
+    """Run ids for a test, unique to it (``name-<8 hex digits>``, so no other
+    test session's processes match); at teardown every process whose command
+    line carries one (``--run ID``, ``--run-id ID``) is killed and reaped. An
+    orchestrator the test SIGKILLs leaves its recorder and hosts re-parented
+    to init, out of ``swarm_procs``' reach: this finds them."""
+    ids: list[str] = []
+
+    def new(name: str) -> str:
+        ids.append(f"{name}-{secrets.token_hex(4)}")
+        return ids[-1]
+
+    try:
+        yield new
+    finally:
+        kill_runs(ids)
 
 
 @pytest.fixture

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import signal
 import subprocess
@@ -40,6 +41,28 @@ def kill_family(proc: subprocess.Popen[bytes] | subprocess.Popen[str]) -> None:
             member.send_signal(signal.SIGKILL)
     psutil.wait_procs(family, timeout=10)
     proc.wait(timeout=10)
+
+
+def run_processes(runs: list[str]) -> list[psutil.Process]:
+    """Every process whose command line carries one of these run ids
+    (``--run ID``: agent hosts, recorders; ``--run-id ID``: ``dbmc launch``),
+    whoever its parent now is (``psutil`` reads ``/proc/*/cmdline``)."""
+    want = set(runs)
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        cmd = proc.info["cmdline"] or []
+        if any(a in ("--run", "--run-id") and b in want for a, b in itertools.pairwise(cmd)):
+            found.append(proc)
+    return found
+
+
+def kill_runs(runs: list[str]) -> None:
+    """SIGKILL every process of these runs (``run_processes``) and wait until they are gone."""
+    procs = run_processes(runs)
+    for proc in procs:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            proc.send_signal(signal.SIGKILL)
+    psutil.wait_procs(procs, timeout=10)
 
 
 def router(endpoint: str) -> subprocess.Popen[bytes]:

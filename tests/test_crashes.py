@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -169,16 +169,17 @@ def test_restart_recorder_writes_a_continuation_read_as_one(
 
 @pytest.mark.parametrize("where", ["--listen", "--connect"])
 def test_orchestrator_killed_everyone_leaves(
-    tmp_path: Path, swarm_procs: list, rounds_of: list, where: str
+    tmp_path: Path, swarm_procs: list, rounds_of: list, swarm_run: Callable[[str], str], where: str
 ) -> None:
     """With its embedded router (``--listen``) the router goes with it; with
-    a router of its own (``--connect``) only its token goes."""
-    ep, out = listen(), tmp_path / "o.mcap"
+    a router of its own (``--connect``) only its token goes. Whatever the
+    outcome, ``swarm_run`` reaps the children the dead orchestrator left."""
+    ep, out, run = listen(), tmp_path / "o.mcap", swarm_run("okill")
     if where == "--connect":
         swarm_procs.append(router(ep))
-    p = launch(swarm_procs, str(write(tmp_path, "realtime", 30.0)), "--run-id", "okill", where, ep,
+    p = launch(swarm_procs, str(write(tmp_path, "realtime", 30.0)), "--run-id", run, where, ep,
                "--record", str(out), "--rrd", str(tmp_path / "o.rrd"))
-    watch(rounds_of, ep, "okill").wait(100)
+    watch(rounds_of, ep, run).wait(100)
     kids = children(p, "agent") + children(p, "recorder")
     assert len(kids) == 3
     p.send_signal(signal.SIGKILL)  # the orchestrator only: its children live in sessions of their own
