@@ -19,12 +19,17 @@
    Watch the recorder like a host (its process, its token): gone, the run
    fails naming it and the states lost, unless ``recorder_optional``;
    ``restart_recorder`` starts a new one on the continuation file
-   ``RUN.<n>.mcap``. A ``connect`` router that goes away is waited for
+   ``RUN.<n>.mcap``. Our own recorder's token gone while its process runs is
+   a stall (the router cut it off): it comes back by itself, and step 5
+   judges its states. A ``connect`` router that goes away is waited for
    (``router_window``): every session reconnects by itself (``net``), and
    agents' tokens lost with it are not hosts dying.
 5. Collect the hosts' stats, publish ``ctrl/stop`` (``published``: every
    state a host sent, a host that never sent its stats counted by what the
-   collector saw of it), wait for the recorder.
+   collector saw of it), wait for the recorder (``ctrl/stop`` again if it
+   comes back from a cut after it); fewer states recorded than published
+   fails the run naming the recorder, the counts and its cuts, unless
+   ``recorder_optional`` (then noted).
 6. Followed from digests, the states of the recorded rounds
    (``Result.rec_x``): from the recording our recorder wrote, read once it
    has exited; without one (``--no-record``, an external recorder) the
