@@ -218,6 +218,7 @@ class Swarm:
         self.run_s = 0.0
         self.recorder_lapses: list[tuple[int, float]] = []  # (round, seconds) our recorder's token was away
         self.recorder_down: tuple[int, float] | None = None  # (round, when) it went, while away
+        self.recorder_shown = False  # this recorder process's token was up
         self.stop_sent: bytes | None = None  # ctrl/stop as published, for a recorder that missed it
 
     # -- Zenoh callbacks: enqueue only --------------------------------------
@@ -671,7 +672,7 @@ class Swarm:
                 writer = o.recorder_args.index("--writer") if "--writer" in o.recorder_args else None
                 keep = [] if writer is None else o.recorder_args[writer : writer + 2]
                 self._spawn_recorder(["--no-rerun", "--force", *keep])
-                self.recorder_lost_at, self.recorder_down = now, None
+                self.recorder_lost_at, self.recorder_down, self.recorder_shown = now, None, False
             elif now - self.recorder_lost_at > o.startup_timeout:
                 raise SwarmFailed(
                     f"the restarted recorder showed no token on {keys.recorder_alive(self.run_id)} within "
@@ -689,21 +690,26 @@ class Swarm:
         """Our recorder's token went or came back during the run: a lapse is
         a stall (the router cuts off a reader that stopped for
         ``net.ROUTER_BLOCK_CLOSE_US``) or its link's loss, and what was sent
-        meanwhile is not in the file. Back after ctrl/stop went out, it missed
-        that: sent again, so it finishes now rather than when reaped."""
-        if self.recorder is None or not hasattr(self, "_t_start"):
+        meanwhile is not in the file. Up after ctrl/stop went out (back from a
+        cut, or a restarted one just started), it missed that: sent again, so
+        it finishes now rather than when reaped. A token that goes before this
+        process showed its own is a killed predecessor's."""
+        if self.recorder is None:
+            return
+        shown, self.recorder_shown = self.recorder_shown, self.recorder_shown or up
+        if not hasattr(self, "_t_start"):
             return
         now = time.monotonic()
         if not up:
-            if self.recorder_down is None and self.recorder.poll() is None:
+            if self.recorder_down is None and shown and self.recorder.poll() is None:
                 self.recorder_down = (self.collector.next, now)
             return
         if self.recorder_down is not None:
             k, since = self.recorder_down
             self.recorder_lapses.append((k, now - since))
             self.recorder_down = None
-            if self.stop_sent is not None:
-                self.pub_stop.put(self.stop_sent)
+        if self.stop_sent is not None:
+            self.pub_stop.put(self.stop_sent)
 
     def _recorder_lapse_text(self) -> str:
         """Our recorder's token lapses, for the messages about its states."""
