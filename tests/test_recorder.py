@@ -759,3 +759,43 @@ def test_foxglove_client_receives_live_states(
         if bg is not None:
             bg.end()
         pub.close()
+
+
+
+def test_far_ahead_states_are_taken_only_just_after_the_link_came_back(tmp_path: Path) -> None:
+    """A gap of more than AHEAD rounds (the router cut the recorder off) is
+    bridged only within RESYNC_S of the link's return (``relinked_at``, set
+    by the orchestrator watch), by the first state after it; a state far
+    ahead at any other time is refused."""
+    from dbmc import keys, wire
+    from recorder.mcaplog import McapLog
+    from recorder.record import AHEAD, RESYNC_S, Recorder
+    from recorder.stream import LiveView
+
+    p = prepared(n=3, duration=30.0, change=None)
+    feed = reference_feed(p, "gap")
+    ids = feed.describe.ids
+
+    def recorder_(name: str) -> Recorder:
+        log = McapLog(tmp_path / f"{name}.mcap", "gap", "mcap")
+        return Recorder("gap", feed.describe, log, LiveView(feed.describe, None, 0.1, 0.3))
+
+    def put(rec: Recorder, rounds: range, now: float) -> None:
+        for k in rounds:
+            for i, payload in feed.payloads(k):
+                rec.on_sample(keys.state("gap", ids[i]), payload, 1_000_000 + k, now)
+
+    before, after = range(51), range(50 + AHEAD + 100, 50 + AHEAD + 200)
+    for relinked, now in ((None, 10.0), (10.0, 10.0 + RESYNC_S / 2), (10.0, 10.0 + 2 * RESYNC_S)):
+        rec = recorder_(f"gap{relinked}-{now}")
+        put(rec, before, 0.0)
+        rec.relinked_at = relinked
+        put(rec, after, now)
+        bridged = relinked is not None and now - relinked < RESYNC_S
+        assert rec.states == 3 * (len(before) + (len(after) if bridged else 0))
+        assert rec.rejected == ({} if bridged else {"far_ahead": 3 * len(after)})
+        if bridged:  # the newest round is known again: a forgery far ahead of it is refused
+            k = after[-1] + AHEAD + 1
+            rec.on_sample(keys.state("gap", ids[0]), wire.encode(wire.State(0, k, k * 0.01, 0.0)), 0, now)
+            assert rec.rejected == {"far_ahead": 1}
+        rec.log.close()
