@@ -1,5 +1,6 @@
 """Unscheduled faults of a real swarm (processes, loopback): the recorder,
-the orchestrator and the router killed mid-run, and a run id already live.
+the orchestrator and the router killed mid-run, the recorder stalled
+(SIGSTOP), and a run id already live.
 Each run is watched from a Zenoh client of the test's own, so a fault is
 injected once the agents are well into the run, not after a guessed delay."""
 
