@@ -1,8 +1,12 @@
 """The checks a run can make against what the paper proves (docs/theory.md §4).
 
-All checks work on per-round extremes of the error (``max_e``, ``min_e``)
-and the segments of a run (one source set, one perturbation state each), so
+All checks work on the per-round extremes of the error (``max_e``,
+``min_e``) as folded into each segment's figures (``dbmc.segstats``, from
+every round, in memory that does not grow with the run) and the segments of
+a run (one source set, one perturbation state, one fault status each), so
 the reference simulator and a recorded swarm are checked by the same code.
+What the figures must watch for a segment (bands, rounds from which a
+largest error is taken) is said here too (``segment_band``, ``watches``).
 A check is ``passed=None`` when its hypotheses do not hold for the run (for
 example no overestimates, or the run ends before the bound applies).
 """
@@ -10,12 +14,17 @@ example no overestimates, or the run ends before the bound applies).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dbmc.gains import PPT, PT, Gain, Nominal
-from dbmc.simulate import Result, Segment
 from dbmc.truth import distances
+
+if TYPE_CHECKING:  # dbmc.simulate imports this module to know what to watch
+    from dbmc.segstats import SegmentFigures
+    from dbmc.simulate import Result, Segment
+    from dbmc.topology import Topology
 
 #: Slack for float rounding, relative to the error scale of the run.
 RTOL = 1e-9
@@ -36,7 +45,9 @@ class Check:
 
 
 def settle_time(times: np.ndarray, max_abs: np.ndarray, band: float) -> float | None:
-    """First time after which max|e| stays within ``band`` (None if never)."""
+    """First time after which max|e| stays within ``band`` (None if never):
+    the definition the segment figures compute round by round
+    (``dbmc.segstats.SegmentFigures.settle``)."""
     out = np.flatnonzero(max_abs > band)
     if not len(out):
         return float(times[0])
@@ -59,35 +70,62 @@ def unperturbed_band(gain: Gain, diameter: int, max_e_start: float, scale: float
     return 1e-3 * scale
 
 
-def default_band(res: Result, seg: Segment) -> float:
-    """The band a settle time is measured into: the theorem's where it has one,
-    the weight envelope on a perturbed segment, else 1e-3·scale. A fault
-    segment's PPT band scales with max|e| at the fault (a fault can leave
-    underestimates only, where max e would give a zero band)."""
-    scale = max(1.0, float(np.nanmax(np.abs(res.x0))))
-    if seg.perturbed and res.bounds is not None and not seg.scaled:
+def segment_band(
+    gain: Gain,
+    seg: Segment,
+    bounds: tuple[np.ndarray, np.ndarray] | None,
+    topo: Topology,
+    scale: float,
+    max_e_start: float,
+    max_abs_start: float,
+) -> float:
+    """The band a segment's settle time is measured into, known at its first
+    round: the theorem's where it has one, the weight envelope on a perturbed
+    segment, else 1e-3·scale (``scale``: max(1, max_i |x_i(0)|) over the
+    known states). A fault segment's PPT band scales with max|e| at the fault
+    (a fault can leave underestimates only, where max e would give a zero band)."""
+    if seg.perturbed and bounds is not None and not seg.scaled:
         # Killed (NaN) and unreachable (inf) nodes have no envelope; after a
         # fault it is that of the whole graph, a bracket, not the live graph's.
-        env = envelope(res, seg)
+        env = envelope(topo, bounds, seg)
         env = env[np.isfinite(env)]
         return (float(np.max(env)) if len(env) else 0.0) + 1e-3 * scale
-    e_start = res.max_abs[seg.start] if seg.faults else res.max_e[seg.start]
-    return unperturbed_band(res.gain, seg.truth.diameter, float(e_start), scale)
+    e_start = max_abs_start if seg.faults else max_e_start
+    return unperturbed_band(gain, seg.truth.diameter, float(e_start), scale)
 
 
-def _monotone(name: str, v: np.ndarray, tol: float) -> Check:
-    rise = float(np.max(np.diff(v))) if len(v) > 1 else 0.0
+def watches(
+    gain: Gain, seg: Segment, dt: float, scale: float, max_e0: float
+) -> tuple[list[float], list[int]]:
+    """What the checks of ``theorem_checks`` need of a segment beyond its
+    default band and steady tail: bands whose settle time they report, and
+    rounds from which they take the largest max|e| (the first segment's PPT
+    bound from (D−1)·T_s, PT exactness from T̄)."""
+    if seg.start != 0:
+        return [], []
+    if isinstance(gain, PPT):
+        d = seg.truth.diameter
+        return [ppt_bound(d, gain.delta, max_e0) + RTOL * scale], [_from_round((d - 1) * gain.Ts, dt)]
+    if isinstance(gain, PT):
+        return [], [_from_round(gain.Tbar, dt)]
+    return [], []
+
+
+def _from_round(t: float, dt: float) -> int:
+    """The first round at or after sim time t."""
+    return int(np.ceil(t / dt - 1e-9))
+
+
+def _monotone(name: str, rise: float, tol: float) -> Check:
     return Check(name, rise <= tol, max(rise, 0.0), tol, "largest one-round increase")
 
 
 def theorem_checks(res: Result) -> list[Check]:
     """Every docs/theory.md §4 check that applies to this run."""
     out: list[Check] = []
-    t = res.times
-    scale = max(1.0, float(np.max(np.abs(res.x0))))
+    scale = res.scale
     tol = RTOL * scale
-    for n, seg in enumerate(res.segments):
-        sl = slice(seg.start, seg.end + 1)
+    for n, (seg, fig) in enumerate(zip(res.segments, res.figures, strict=True)):
         tag = f" (segment {n})" if len(res.segments) > 1 else ""
         if seg.frozen:
             # A frozen node is a fixed input, not a DBMC node: it can pull its
@@ -96,17 +134,16 @@ def theorem_checks(res: Result) -> list[Check]:
             out.append(Check(f"V+ non-increasing{tag}", None, detail=why))
             out.append(Check(f"V- non-increasing{tag}", None, detail=why))
         elif not seg.perturbed:
-            out.append(_monotone(f"V+ non-increasing{tag}", res.v_plus[sl], tol))
-            out.append(_monotone(f"V- non-increasing{tag}", res.v_minus[sl], tol))
-    first = res.segments[0]
-    sl = slice(first.start, first.end + 1)
-    over = bool(res.min_e[0] >= -tol)
+            out.append(_monotone(f"V+ non-increasing{tag}", fig.rise_plus, tol))
+            out.append(_monotone(f"V- non-increasing{tag}", fig.rise_minus, tol))
+    first, fig0 = res.segments[0], res.figures[0]
+    over = bool(res.min_e0 >= -tol)
     if not first.perturbed:
         out.append(
             Check(
                 "overestimates stay overestimates",
-                bool(np.min(res.min_e[sl]) >= -tol),
-                float(np.min(res.min_e[sl])),
+                bool(fig0.min_e_min >= -tol),
+                fig0.min_e_min,
                 -tol,
                 "min_i e_i over the first segment",
             )
@@ -114,11 +151,11 @@ def theorem_checks(res: Result) -> list[Check]:
             else Check("overestimates stay overestimates", None, detail="initial states not overestimates")
         )
     g = res.gain
-    t_end = float(t[first.end])
+    t_end = float(first.end * res.dt)
     if isinstance(g, PPT):
-        out.append(_ppt_check(res, first, over, tol, t_end))
+        out.append(_ppt_check(res, first, fig0, over, tol, t_end))
     if isinstance(g, PT):
-        out.append(_pt_check(res, first, t_end))
+        out.append(_pt_check(res, first, fig0, t_end))
     if isinstance(g, Nominal):
         lo, hi = first.truth.gain_window
         inside = lo < g.eta < hi
@@ -132,23 +169,23 @@ def theorem_checks(res: Result) -> list[Check]:
                 ("inside" if inside else "outside") + " the window (sufficient, not necessary)",
             )
         )
-    for n, seg in enumerate(res.segments):
+    for n, (seg, fig) in enumerate(zip(res.segments, res.figures, strict=True)):
         if seg.perturbed and res.bounds is not None:
             if seg.scaled or seg.dead or seg.unreachable or seg.frozen:
                 name = f"perturbed: steady |e| within weight envelope (segment {n})"
                 why = "a fault changed the graph or its weights; the envelope is of the whole nominal graph"
                 out.append(Check(name, None, detail=why))
             else:
-                out.append(_envelope_check(res, seg, n, scale))
+                out.append(_envelope_check(fig, n))
     return out
 
 
-def _ppt_check(res: Result, seg: Segment, over: bool, tol: float, t_end: float) -> Check:
+def _ppt_check(res: Result, seg: Segment, fig: SegmentFigures, over: bool, tol: float, t_end: float) -> Check:
     g = res.gain
     assert isinstance(g, PPT)
     name = "PPT bound after (D-1)Ts"
     d = seg.truth.diameter
-    bound = ppt_bound(d, g.delta, float(res.max_e[0]))
+    bound = ppt_bound(d, g.delta, res.e_max0)
     t_b = (d - 1) * g.Ts
     if not over:
         return Check(name, None, bound=bound, detail="needs overestimated initial states")
@@ -156,9 +193,8 @@ def _ppt_check(res: Result, seg: Segment, over: bool, tol: float, t_end: float) 
         return Check(name, None, bound=bound, detail="weights perturbed")
     if t_b > t_end:
         return Check(name, None, bound=bound, detail=f"{_ends(res, t_end)} before (D-1)Ts = {t_b:g}")
-    k0 = int(np.ceil(t_b / res.dt - 1e-9))
-    worst = float(np.max(res.max_abs[k0 : seg.end + 1]))
-    reached = settle_time(res.times[: seg.end + 1], res.max_abs[: seg.end + 1], bound + tol)
+    worst = fig.max_from[_from_round(t_b, res.dt)]
+    reached = fig.settle(bound + tol, res.dt)
     return Check(
         name,
         worst <= bound + tol,
@@ -168,7 +204,7 @@ def _ppt_check(res: Result, seg: Segment, over: bool, tol: float, t_end: float) 
     )
 
 
-def _pt_check(res: Result, seg: Segment, t_end: float) -> Check:
+def _pt_check(res: Result, seg: Segment, fig: SegmentFigures, t_end: float) -> Check:
     g = res.gain
     assert isinstance(g, PT)
     name = "PT exact at Tbar"
@@ -176,8 +212,7 @@ def _pt_check(res: Result, seg: Segment, t_end: float) -> Check:
         return Check(name, None, bound=PT_ATOL, detail=f"{_ends(res, t_end)} before Tbar = {g.Tbar:g}")
     if seg.perturbed:
         return Check(name, None, bound=PT_ATOL, detail="weights perturbed")
-    k0 = int(np.ceil(g.Tbar / res.dt - 1e-9))
-    worst = float(np.max(res.max_abs[k0 : seg.end + 1]))
+    worst = fig.max_from[_from_round(g.Tbar, res.dt)]
     return Check(name, worst <= PT_ATOL, worst, PT_ATOL, f"max |e| from t = {g.Tbar:g} on")
 
 
@@ -190,27 +225,23 @@ def _ends(res: Result, t_end: float) -> str:
     return f"run ends at {t_end:g}"
 
 
-def envelope(res: Result, seg: Segment) -> np.ndarray:
+def envelope(topo: Topology, bounds: tuple[np.ndarray, np.ndarray], seg: Segment) -> np.ndarray:
     """Per node, the largest |e| the perturbed weights can sustain: the
     distance under w_min and w_max brackets every trajectory's limit."""
-    assert res.bounds is not None
-    mask = res.topo.mask(seg.sources)
-    lo = distances(res.topo, mask, res.bounds[0])
-    hi = distances(res.topo, mask, res.bounds[1])
+    mask = topo.mask(seg.sources)
+    lo = distances(topo, mask, bounds[0])
+    hi = distances(topo, mask, bounds[1])
     x = seg.truth.x_star
     return np.maximum(hi - x, x - lo)
 
 
-def _envelope_check(res: Result, seg: Segment, n: int, scale: float) -> Check:
+def _envelope_check(fig: SegmentFigures, n: int) -> Check:
     name = f"perturbed: steady |e| within weight envelope (segment {n})"
-    bound = default_band(res, seg)
-    tail = slice(seg.start + int(0.9 * (seg.end - seg.start)), seg.end + 1)
-    worst = float(np.max(res.max_abs[tail]))
     return Check(
         name,
-        worst <= bound,
-        worst,
-        bound,
+        fig.steady <= fig.band,
+        fig.steady,
+        fig.band,
         "max |e| over the last 10% of the segment; bound = max_i envelope_i + 1e-3·scale",
     )
 

@@ -13,20 +13,27 @@ Every fault starts a segment whose truth is that of the live graph
 unreachable nodes, and the smallest state of the unreachable ones is kept
 per round (``far_min``: their count-to-infinity growth).
 
-Recording: per round, the largest and smallest error (so V+, V−, max|e| and
-every check use every round); full state vectors every ``stride`` rounds,
-with ``stride`` chosen so they stay within a memory budget.
+Recording, in memory that does not grow with the run's length: per round,
+the largest and smallest error are folded into each segment's figures
+(``dbmc.segstats``: every check and summary figure uses every round) and into
+the error series (per round while it fits in what the recorded states leave
+of the budget, else per block of rounds: their largest and smallest); full
+state vectors every ``stride`` rounds, with ``stride`` chosen so they stay
+within the budget.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from dbmc import checks, segstats, sizes
 from dbmc import faults as faults_mod
 from dbmc import truth as truth_mod
 from dbmc.faults import FaultSchedule, FaultState
@@ -51,6 +58,23 @@ def record_stride(rounds: int, n: int, budget_bytes: float) -> int:
     """Full states are kept every this many rounds (and at the last), so that
     they fit in ``budget_bytes``; agent hosts sample their digests by it."""
     return max(1, math.ceil((rounds + 1) * n * 8 / budget_bytes))
+
+
+#: The error series may keep this many points whatever the budget.
+SERIES_MIN_POINTS = 4096
+#: Rounds buffered before they are folded into the figures and the series.
+CHUNK = 4096
+
+
+def series_block(rounds: int, n: int, budget_bytes: float) -> int:
+    """Rounds per point of the error series: 1 while every round's point
+    (``sizes.SERIES`` bytes with what an output derives from it) fits in what
+    the recorded states leave of ``budget_bytes`` (room for at least
+    ``SERIES_MIN_POINTS`` points), else the fewest that fit."""
+    stride = record_stride(rounds, n, budget_bytes)
+    states = (rounds // stride + 2) * n * 8
+    points = max(SERIES_MIN_POINTS, int((budget_bytes - states) // sizes.SERIES))
+    return max(1, math.ceil((rounds + 1) / points))
 
 
 @dataclass(frozen=True)
@@ -81,25 +105,29 @@ class Segment:
 
 @dataclass(frozen=True, eq=False)
 class Result:
+    """A run: its segments with their figures (what the summary and checks
+    use, from every round), the error series and the recorded states."""
+
     topo: Topology
     gain: Gain
     dt: float
     x0: np.ndarray  # (n,) initial states
-    max_e: np.ndarray  # (rounds+1,) max_i e_i per round
-    min_e: np.ndarray  # (rounds+1,) min_i e_i per round
+    max_e: np.ndarray  # (P,) max_i e_i per round, or per block of ``block`` rounds the largest
+    min_e: np.ndarray  # (P,) min_i e_i per round, or per block the smallest
     rec_rounds: np.ndarray  # (T,) recorded rounds
     rec_x: np.ndarray  # (T, n) states at recorded rounds
     segments: tuple[Segment, ...]
     bounds: tuple[np.ndarray, np.ndarray] | None  # per-slot (w_min, w_max) when perturbed
-    far_min: np.ndarray | None = None  # (rounds+1,) smallest unreachable state, NaN if none
-
-    @property
-    def rounds(self) -> int:
-        return len(self.max_e) - 1
+    figures: tuple[segstats.SegmentFigures, ...]  # per segment
+    rounds: int  # the last round
+    scale: float  # max(1, max_i |x_i(0)|): the checks' float slack is relative to it
+    band_scale: float  # the same over the known x(0) (NaN left out): the default bands'
+    block: int = 1  # rounds per point of the error series
 
     @property
     def times(self) -> np.ndarray:
-        return np.arange(len(self.max_e)) * self.dt
+        """Sim time of each series point (of its block's first round)."""
+        return np.arange(0, len(self.max_e) * self.block, self.block) * self.dt
 
     @property
     def v_plus(self) -> np.ndarray:
@@ -112,6 +140,21 @@ class Result:
     @property
     def max_abs(self) -> np.ndarray:
         return np.maximum(self.v_plus, self.v_minus) + 0.0  # + 0.0 turns -0.0 into 0.0
+
+    @property
+    def e_max0(self) -> float:
+        """max_i e_i(0)."""
+        return self.figures[0].max_e_start
+
+    @property
+    def min_e0(self) -> float:
+        """min_i e_i(0)."""
+        return self.figures[0].min_e_start
+
+    @property
+    def final_max_abs(self) -> float:
+        """max_i |e_i| at the last round."""
+        return self.figures[-1].final
 
 
 #: Graphs at least this large are stepped in a locality order (see below).
@@ -275,12 +318,19 @@ def _ideal_links(topo: Topology) -> Links:
 
 class Trajectory:
     """Accumulates a run round by round into a ``Result``: per-round error
-    extremes against the truth of the current source set, states every
-    ``stride`` rounds (chosen from a memory budget), and the segments.
+    extremes against the truth of the current source set, folded into each
+    segment's figures and into the error series, states every ``stride``
+    rounds (chosen from a memory budget), and the segments. Its memory does
+    not grow with the run's length: the states and the series stay within
+    ``budget_bytes``, the figures and buffers take a fixed amount.
 
     Used by the reference simulator and by anything that collects what a
     swarm published, so both are checked by the same code. Rounds must be
-    added in order 0, 1, ..., ``rounds``.
+    added in order 0, 1, ..., ``rounds``. ``band``: a settle band measured
+    besides the default ones (``dbmc.summary.summary``'s ``band``); ``x0``:
+    the initial states the run starts from, for the checks' float slack and
+    the default bands when round 0 comes without its states (a swarm
+    followed by its digests).
     """
 
     def __init__(
@@ -294,34 +344,72 @@ class Trajectory:
         budget_bytes: float = 256e6,
         bounds: tuple[np.ndarray, np.ndarray] | None = None,
         faults: FaultSchedule | None = None,
+        band: float | None = None,
+        x0: np.ndarray | None = None,
     ) -> None:
         self.topo, self.gain, self.dt, self.rounds = topo, gain, dt, rounds
         self._fstate = FaultState(faults, topo) if faults else None
+        self._fault_rounds = _fault_rounds(faults)
         self._faulted = False
         self._meta: dict[str, Any] = {}
         self._counted: np.ndarray | None = None
         self._far: np.ndarray | None = None
-        self.far_min = np.full(rounds + 1, np.nan) if faults else None
         self._entered = -1
         self.stride = stride = record_stride(rounds, topo.n, budget_bytes)
         self.rec_rounds = np.unique(np.r_[np.arange(0, rounds + 1, stride), rounds])
         self.rec_x = np.full((len(self.rec_rounds), topo.n), np.nan)
-        self.max_e = np.empty(rounds + 1)
-        self.min_e = np.empty(rounds + 1)
+        #: Rounds per point of the error series.
+        self.block = series_block(rounds, topo.n, budget_bytes)
+        self._s_max = np.full(rounds // self.block + 1, -np.inf)
+        self._s_min = np.full(rounds // self.block + 1, np.inf)
+        self._buf = np.empty((3, min(CHUNK, rounds + 1)))  # max_e, min_e, far_min of unfolded rounds
+        self._n_buf = 0
+        self._ring = min(segstats.TAIL_RING, rounds + 1)
         self.by_round: dict[int, list[Event]] = {}
         for ev in events:
             self.by_round.setdefault(ev.round, []).append(ev)
         self._truths: dict[tuple[str, ...], Truth] = {}
         self.sources = tuple(sources)
         self.perturbed = False
+        self._event_rounds = self._changes()
         self.truth = self.truth_for(self.sources)
         self.segments: list[Segment] = []
+        self._figures: list[segstats.SegmentFigures] = []
+        self._tracker = segstats.SegmentTracker(0, self._ring)
         self._seg_start = 0
         self._bounds = bounds
+        self._band = band
+        self._x0_hint = None if x0 is None else np.array(x0, dtype=np.float64)
+        self.scale = self.band_scale = 1.0
         self._e = np.empty(topo.n)
         self._r = 0
         self.next_round = 0
         self.x0: np.ndarray | None = None
+
+    def _changes(self) -> list[int]:
+        """The rounds whose events change the source set or the perturbation."""
+        out, state = [], (self.sources, self.perturbed)
+        for k in sorted(self.by_round):
+            new_sources, new_pert = state
+            for ev in self.by_round[k]:
+                if ev.sources is not None:
+                    new_sources = tuple(ev.sources)
+                if ev.perturbation is not None:
+                    new_pert = ev.perturbation
+            if (new_sources, new_pert) != state:
+                out.append(k)
+            state = (new_sources, new_pert)
+        return out
+
+    def _planned_end(self, start: int) -> int:
+        """The last round of the segment from ``start``, as the events and the
+        fault schedule known now have it."""
+        ends = [self.rounds + 1]
+        for rounds in (self._event_rounds, self._fault_rounds):
+            i = bisect.bisect_right(rounds, start)
+            if i < len(rounds):
+                ends.append(rounds[i])
+        return min(ends) - 1
 
     def add_faults(self, faults: FaultSchedule) -> None:
         """Take ``faults`` as the run's schedule from the next round on (faults
@@ -331,8 +419,13 @@ class Trajectory:
         for k in range(self.next_round):
             fs.apply(k)
         self._fstate = fs
-        if self.far_min is None:
-            self.far_min = np.full(self.rounds + 1, np.nan)
+        self._fault_rounds = _fault_rounds(faults)
+        tr = self._tracker
+        if tr.began:
+            # The segment may now end earlier: watch its new tail if not begun
+            # yet (else the tail comes from the tracker's ring).
+            self._fold()
+            tr.watch(segstats.tail_start(tr.start, self._planned_end(tr.start)))
 
     def truth_for(self, sources: tuple[str, ...]) -> Truth:
         if sources not in self._truths:
@@ -359,11 +452,14 @@ class Trajectory:
         fault_now = applied is not None and bool(applied.faults)
         if (new_sources, new_pert) != (self.sources, self.perturbed) or fault_now:
             if k > self._seg_start:
+                self._fold()
+                self._figures.append(self._tracker.figures(k - 1))
                 self.segments.append(
                     Segment(self._seg_start, k - 1, self.sources, self.truth, self.perturbed, **self._meta)
                 )
                 self._seg_start = k
                 self._meta = {}
+                self._tracker = segstats.SegmentTracker(k, self._ring)
             self.sources, self.perturbed = new_sources, new_pert
             self._faulted |= fault_now
             if self._faulted:
@@ -400,35 +496,87 @@ class Trajectory:
         0) stays NaN, for the caller to fill. Fault segments' unreachable
         growth (``far_min``) is not known."""
         self.enter(k)
-        self.max_e[k], self.min_e[k] = max_e, min_e
         self._keep(k, x)
+        self._push(max_e, min_e, np.nan)
 
     def _keep(self, k: int, x: np.ndarray | None) -> None:
         if k == 0:
             self.x0 = np.full(self.topo.n, np.nan) if x is None else np.array(x, dtype=np.float64)
+            self._scales(self.x0 if x is not None or self._x0_hint is None else self._x0_hint)
         if self._r < len(self.rec_rounds) and self.rec_rounds[self._r] == k:
             if x is not None:
                 self.rec_x[self._r] = x
             self._r += 1
         self.next_round = k + 1
 
+    def _scales(self, x0: np.ndarray) -> None:
+        """The checks' and the default bands' scale from x(0) (a hint's
+        sources in force at round 0 are at 0, as the run pins them)."""
+        if x0 is self._x0_hint:
+            x0 = x0.copy()
+            x0[self.topo.mask(self.sources)] = 0.0
+        a = np.abs(x0)
+        self.scale = max(1.0, float(np.max(a)))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # no known state at all: scale 1
+            self.band_scale = max(1.0, float(np.nanmax(a)))
+
+    def _push(self, max_e: float, min_e: float, far: float) -> None:
+        i = self._n_buf
+        self._buf[0, i], self._buf[1, i], self._buf[2, i] = max_e, min_e, far
+        self._n_buf = i + 1
+        if self._n_buf == self._buf.shape[1]:
+            self._fold()
+
+    def _fold(self) -> None:
+        """The buffered rounds into the segment's figures and the series."""
+        m = self._n_buf
+        if not m:
+            return
+        max_e, min_e = self._buf[0, :m], self._buf[1, :m]
+        a = self._tracker.next
+        self._tracker.fold(max_e, min_e, self._buf[2, :m], self._begin)
+        if self.block == 1:
+            self._s_max[a : a + m] = max_e
+            self._s_min[a : a + m] = min_e
+        else:
+            j = np.arange(a, a + m) // self.block
+            starts = np.flatnonzero(np.r_[True, j[1:] != j[:-1]])
+            at = j[starts]
+            self._s_max[at] = np.maximum(self._s_max[at], np.maximum.reduceat(max_e, starts))
+            self._s_min[at] = np.minimum(self._s_min[at], np.minimum.reduceat(min_e, starts))
+        self._n_buf = 0
+
+    def _begin(self, tr: segstats.SegmentTracker) -> None:
+        """A segment's first round is in: its default band and what its
+        checks will ask for (``dbmc.checks.watches``)."""
+        end = self._planned_end(tr.start)
+        seg = Segment(tr.start, end, self.sources, self.truth, self.perturbed, **self._meta)
+        max_e, _, max_abs = tr.first
+        bounds, scale = self._bounds, self.band_scale
+        tr.band = checks.segment_band(self.gain, seg, bounds, self.topo, scale, max_e, max_abs)
+        bands, rounds = checks.watches(self.gain, seg, self.dt, self.scale, max_e)
+        for b in (tr.band, *bands, *(() if self._band is None else (self._band,))):
+            tr.track_band(b)
+        for k0 in (segstats.tail_start(seg.start, seg.end), *rounds):
+            tr.watch(k0)
+
     def add(self, k: int, x: np.ndarray) -> None:
         """Round k's states (after the events of round k took effect)."""
         self.enter(k)
         if self._counted is None:
             np.subtract(x, self.truth.x_star, out=self._e)
-            self.max_e[k], self.min_e[k] = self._e.max(), self._e.min()
+            max_e, min_e = self._e.max(), self._e.min()
         else:
             with np.errstate(invalid="ignore"):
                 np.subtract(x, self.truth.x_star, out=self._e)
             c = self._counted
             # Nobody left to count (every node killed, frozen or cut off): no error.
-            self.max_e[k] = np.max(self._e, where=c, initial=-np.inf) if c.any() else 0.0
-            self.min_e[k] = np.min(self._e, where=c, initial=np.inf) if c.any() else 0.0
-        if self._far is not None:
-            assert self.far_min is not None
-            self.far_min[k] = np.min(x[self._far])
+            max_e = np.max(self._e, where=c, initial=-np.inf) if c.any() else 0.0
+            min_e = np.min(self._e, where=c, initial=np.inf) if c.any() else 0.0
+        far = np.min(x[self._far]) if self._far is not None else np.nan
         self._keep(k, x)
+        self._push(max_e, min_e, far)
 
     def result(self, partial: bool = False) -> Result:
         """The run as a Result: every round added, or with ``partial`` the
@@ -436,25 +584,36 @@ class Trajectory:
         round 0 is in)."""
         assert self.x0 is not None and (partial or self.next_round == self.rounds + 1), "rounds missing"
         last = self.next_round - 1
-        segments = [
-            *(s for s in self.segments if s.end <= last),
+        self._fold()
+        segments = (
+            *self.segments,
             Segment(self._seg_start, last, self.sources, self.truth, self.perturbed, **self._meta),
-        ]
+        )
         perturbed = any(s.perturbed for s in segments)
         kept = self.rec_rounds <= last
+        points = last // self.block + 1
         return Result(
             self.topo,
             self.gain,
             self.dt,
             self.x0,
-            self.max_e[: last + 1],
-            self.min_e[: last + 1],
+            self._s_max[:points],
+            self._s_min[:points],
             self.rec_rounds[kept],
             self.rec_x[kept],
-            tuple(segments),
+            segments,
             self._bounds if perturbed else None,
-            None if self.far_min is None else self.far_min[: last + 1],
+            (*self._figures, self._tracker.figures(last)),
+            last,
+            self.scale,
+            self.band_scale,
+            self.block,
         )
+
+
+def _fault_rounds(faults: FaultSchedule | None) -> list[int]:
+    """The rounds at which a fault acts (each starts a segment), in order."""
+    return sorted({f.round for f in faults.faults}) if faults else []
 
 
 def run(
@@ -463,11 +622,22 @@ def run(
     events: Sequence[Event] = (),
     budget_bytes: float = 256e6,
     progress: Callable[[int], None] | None = None,
+    band: float | None = None,
 ) -> Result:
     """Run ``rounds`` steps from the simulation's current state, applying
-    ``events``; ``progress(k)`` is called every few hundred rounds."""
+    ``events``; ``progress(k)`` is called every few hundred rounds; ``band``:
+    a settle band to measure besides the default ones."""
     traj = Trajectory(
-        sim.topo, sim.gain, sim.dt, sim.sources, rounds, events, budget_bytes, sim.weight_bounds, sim.faults
+        sim.topo,
+        sim.gain,
+        sim.dt,
+        sim.sources,
+        rounds,
+        events,
+        budget_bytes,
+        sim.weight_bounds,
+        sim.faults,
+        band,
     )
     every = max(1, min(500, rounds // 200))
     for k in range(rounds + 1):
@@ -487,8 +657,9 @@ def run(
     return traj.result()
 
 
-def reference(p: Any, progress: Callable[[int], None] | None = None) -> Result:
-    """Run the reference simulator on a ``dbmc.scenario.Prepared`` scenario."""
+def reference(p: Any, progress: Callable[[int], None] | None = None, band: float | None = None) -> Result:
+    """Run the reference simulator on a ``dbmc.scenario.Prepared`` scenario
+    (``band``: a settle band to measure besides the default ones)."""
     sc = p.scenario
     sim = Simulation(
         p.topo,
@@ -501,4 +672,4 @@ def reference(p: Any, progress: Callable[[int], None] | None = None) -> Result:
         sc.protocol.absolute,
         faults=p.faults,
     )
-    return run(sim, p.rounds, p.events, sc.run.record_budget_mb * 1e6, progress)
+    return run(sim, p.rounds, p.events, sc.run.record_budget_mb * 1e6, progress, band)

@@ -1,4 +1,5 @@
-"""The run summary every command reports, computed once from a ``Result``:
+"""The run summary every command reports, computed once from a ``Result``
+(its segments' figures, ``dbmc.segstats``: every round counts, none is kept):
 settle times and errors per source segment, the theorem checks
 (``dbmc.checks``), the theorem's settle bound. ``dbmc simulate``, ``dbmc
 launch``, ``dbmc info`` and the sweeps all show this dictionary; printing it
@@ -8,35 +9,35 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from dbmc import checks
 from dbmc.gains import PPT, PT
 from dbmc.scenario import Prepared
+from dbmc.segstats import SegmentFigures
 from dbmc.simulate import Result, Segment
 
 
 def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, Any]:
-    """The numbers the summary table and ``--json`` show."""
+    """The numbers the summary table and ``--json`` show. ``band``: the settle
+    band instead of the default ones; the run must have been followed with
+    it (``dbmc.simulate.Trajectory``'s ``band``)."""
     first = res.segments[0]
     segs = []
-    for seg in res.segments:
-        b = band if band is not None else checks.default_band(res, seg)
-        sl = slice(seg.start, seg.end + 1)
-        settle = checks.settle_time(res.times[sl], res.max_abs[sl], b)
-        tail = slice(seg.start + int(0.9 * (seg.end - seg.start)), seg.end + 1)
+    for seg, fig in zip(res.segments, res.figures, strict=True):
+        b = band if band is not None else fig.band
+        settle = fig.settle(b, res.dt)
+        start = seg.start * res.dt
         segs.append(
             {
-                "start": float(res.times[seg.start]),
-                "end": float(res.times[seg.end]),
+                "start": start,
+                "end": seg.end * res.dt,
                 "sources": list(seg.sources),
                 "perturbed": seg.perturbed,
                 "band": b,
                 "settle_time": settle,
-                "recovery": None if settle is None else settle - float(res.times[seg.start]),
-                "final_max_abs_error": float(res.max_abs[seg.end]),
-                "steady_max_abs_error": float(np.max(res.max_abs[tail])),
-                **_fault_fields(res, seg),
+                "recovery": None if settle is None else settle - start,
+                "final_max_abs_error": fig.final,
+                "steady_max_abs_error": fig.steady,
+                **_fault_fields(res, seg, fig),
             }
         )
     cks = checks.theorem_checks(res)
@@ -48,14 +49,14 @@ def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, An
         "diameter": first.truth.diameter,
         "zeta": first.truth.zeta,
         "gain_window": list(first.truth.gain_window),
-        "duration": float(res.times[-1]),
+        "duration": res.rounds * res.dt,
         "dt": res.dt,
         "rounds": res.rounds,
-        "e_max0": float(res.max_e[0]),
+        "e_max0": res.e_max0,
         "settle_time": segs[0]["settle_time"],
         "settle_bound": theory_settle_bound(res),
         "band": segs[0]["band"],
-        "final_max_abs_error": float(res.max_abs[-1]),
+        "final_max_abs_error": res.final_max_abs,
         "u_inf": checks.u_inf(res),
         "segments": segs,
         "faults": [
@@ -74,14 +75,14 @@ def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, An
     }
 
 
-def _fault_fields(res: Result, seg: Segment) -> dict[str, Any]:
+def _fault_fields(res: Result, seg: Segment, fig: SegmentFigures) -> dict[str, Any]:
     """A segment's fault status: the faults that began it, the killed, frozen
     and unreachable nodes (ids), and how far the unreachable states grew over
     the segment (count-to-infinity: DBMC has no bound there)."""
     growth = None
-    if seg.unreachable and res.far_min is not None:
-        lo, hi = float(res.far_min[seg.start]), float(res.far_min[seg.end])
-        span = float(res.times[seg.end] - res.times[seg.start])
+    if seg.unreachable:
+        lo, hi = fig.far_start, fig.far_end
+        span = seg.end * res.dt - seg.start * res.dt
         growth = {"min_state_start": lo, "min_state_end": hi, "rate": (hi - lo) / span if span > 0 else 0.0}
     return {
         "faults": list(seg.faults),

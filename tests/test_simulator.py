@@ -10,7 +10,7 @@ from dbmc import checks, gains, scenario, truth
 from dbmc.graphs import line, random_geometric
 from dbmc.links import build_links
 from dbmc.perturb import PerturbationSpec
-from dbmc.simulate import Event, Simulation, reference, run
+from dbmc.simulate import SERIES_MIN_POINTS, Event, Simulation, reference, run
 from dbmc.topology import compile_graph
 
 
@@ -57,7 +57,16 @@ def test_recording_stays_within_the_memory_budget() -> None:
     res = run(sim, 20_000, budget_bytes=budget)
     assert res.rec_x.nbytes <= budget + 2 * 50 * 8
     assert res.rec_rounds[0] == 0 and res.rec_rounds[-1] == 20_000
-    assert len(res.max_e) == 20_001  # the per-round extremes are all kept
+    # The states fill the budget: the error series keep their floor of points,
+    # each the envelope of its block of rounds (what every round gives).
+    assert SERIES_MIN_POINTS / 2 < len(res.max_e) <= SERIES_MIN_POINTS and res.block > 1
+    sim = Simulation(topo, gains.Nominal(2.0), ["1"], np.full(50, 100.0), 0.01)
+    full = run(sim, 20_000)
+    assert full.block == 1 and len(full.max_e) == 20_001
+    cut = np.arange(0, 20_001, res.block)
+    np.testing.assert_array_equal(res.max_e, np.maximum.reduceat(full.max_e, cut))
+    np.testing.assert_array_equal(res.min_e, np.minimum.reduceat(full.min_e, cut))
+    np.testing.assert_array_equal(res.times, full.times[cut])
 
 
 def test_source_change_pins_new_sources_and_reconverges() -> None:

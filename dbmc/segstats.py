@@ -1,0 +1,189 @@
+"""What the summary and the theorem checks need of one segment of a run,
+folded in chunk by chunk of rounds, in memory that does not grow with the
+segment's length (``dbmc.simulate.Trajectory`` feeds it).
+
+Per segment: the first round's error extremes, the last round's max |e|,
+the largest one-round rise of V+ and V−, the smallest min_i e_i, the
+unreachable nodes' smallest state at both ends, and two kinds of watch
+registered before the rounds they need are folded in:
+
+- a band b: the last round with max |e| > b (a settle time is the round
+  after it: the last entry into the band);
+- a round k0: the largest max |e| from k0 on (the PPT and PT checks, and
+  the steady tail, the last 10% of the segment, from the round the segment
+  is planned to end at).
+
+A segment can end before its planned end (a fault announced during a swarm
+run: a host's death; a run that failed). Its steady tail is then taken from a
+ring of the last ``TAIL_RING`` rounds' max |e|: exact when that tail is at
+most ``TAIL_RING`` rounds long, else the largest over its last ``TAIL_RING``
+rounds (``SegmentFigures.steady_rounds`` says how many were seen).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Rounds of max |e| kept for the steady tail of a segment that ends early.
+TAIL_RING = 65_536
+
+
+def tail_start(start: int, end: int) -> int:
+    """First round of the steady tail of the segment start..end: its last 10%."""
+    return start + int(0.9 * (end - start))
+
+
+@dataclass(frozen=True)
+class SegmentFigures:
+    """One segment's figures (rounds ``start`` .. ``end``)."""
+
+    start: int
+    end: int
+    max_e_start: float
+    min_e_start: float
+    max_abs_start: float
+    band: float  # the default settle band (``dbmc.checks.segment_band``)
+    final: float  # max |e| at ``end``
+    steady: float  # largest max |e| over the steady tail
+    steady_rounds: int  # rounds that figure covers (the tail's length unless cut short past the ring)
+    rise_plus: float  # largest one-round increase of V+ (0 for a one-round segment)
+    rise_minus: float
+    min_e_min: float  # smallest min_i e_i over the segment
+    far_start: float  # smallest unreachable state at ``start`` and ``end`` (NaN: none)
+    far_end: float
+    last_above: dict[float, int] = field(default_factory=dict)  # band -> last round above it (start-1: none)
+    max_from: dict[int, float] = field(default_factory=dict)  # k0 -> largest max |e| over k0..end
+
+    def settle(self, band: float, dt: float) -> float | None:
+        """The first time after which max |e| stays within ``band`` to the
+        segment's end (its start if always within, None if not at the end)."""
+        if band not in self.last_above:
+            raise KeyError(f"band {band!r} was not tracked for the segment from round {self.start}")
+        last = self.last_above[band]
+        if last < self.start:
+            return self.start * dt
+        return None if last >= self.end else (last + 1) * dt
+
+
+class SegmentTracker:
+    """Folds one segment's rounds in, in order, chunk by chunk."""
+
+    def __init__(self, start: int, ring: int = TAIL_RING) -> None:
+        assert ring >= 1, "the tail ring holds at least one round"
+        self.start = start
+        self.next = start  # the first round not folded in yet
+        self.began = False
+        self.band = 0.0
+        self.first = (0.0, 0.0, 0.0)
+        self.final = 0.0
+        self.far_start = self.far_end = np.nan
+        self.rise_plus: float | None = None
+        self.rise_minus: float | None = None
+        self.prev_plus = self.prev_minus = 0.0
+        self.min_e_min = np.inf
+        self.last_above: dict[float, int] = {}
+        self.max_from: dict[int, float] = {}
+        self._ring = np.empty(ring)
+        self._seen = 0
+
+    def track_band(self, band: float) -> None:
+        """Watch a band from the segment's start (before any round is folded)."""
+        assert self.next == self.start, "a band is tracked from the segment's first round"
+        self.last_above.setdefault(band, self.start - 1)
+
+    def watch(self, k0: int) -> bool:
+        """Keep the largest max |e| from round k0 on; False when k0 is already
+        folded in (the figure would miss rounds)."""
+        if k0 in self.max_from:
+            return True
+        if k0 < self.next:
+            return False
+        self.max_from[k0] = -np.inf
+        return True
+
+    def fold(
+        self,
+        max_e: np.ndarray,
+        min_e: np.ndarray,
+        far: np.ndarray,
+        begin: Callable[[SegmentTracker], None] | None = None,
+    ) -> None:
+        """Rounds ``next`` .. ``next + len(max_e) - 1``: their error extremes and
+        the unreachable nodes' smallest state (NaN where none). ``begin`` is
+        called once the first round's figures are in (``first``) and before
+        any round is folded: the bands and watches that need them."""
+        a, m = self.next, len(max_e)
+        if not m:
+            return
+        v_plus = np.maximum(0.0, max_e)
+        v_minus = np.maximum(0.0, -min_e)
+        max_abs = np.maximum(v_plus, v_minus) + 0.0  # + 0.0 turns -0.0 into 0.0
+        if not self.began:
+            self.began = True
+            self.first = (float(max_e[0]), float(min_e[0]), float(max_abs[0]))
+            self.far_start = float(far[0])
+            if begin is not None:
+                begin(self)
+            d_plus, d_minus = np.diff(v_plus), np.diff(v_minus)
+        else:
+            d_plus = np.diff(v_plus, prepend=self.prev_plus)
+            d_minus = np.diff(v_minus, prepend=self.prev_minus)
+        if len(d_plus):
+            self.rise_plus = _top(self.rise_plus, np.max(d_plus))
+            self.rise_minus = _top(self.rise_minus, np.max(d_minus))
+        self.prev_plus, self.prev_minus = v_plus[-1], v_minus[-1]
+        self.min_e_min = np.minimum(self.min_e_min, np.min(min_e))
+        for band in self.last_above:
+            above = np.flatnonzero(max_abs > band)
+            if len(above):
+                self.last_above[band] = a + int(above[-1])
+        for k0, top in self.max_from.items():
+            if k0 < a + m:
+                self.max_from[k0] = np.maximum(top, np.max(max_abs[max(0, k0 - a) :]))
+        self.final = float(max_abs[-1])
+        self.far_end = float(far[-1])
+        self._remember(max_abs)
+        self.next = a + m
+
+    def _remember(self, max_abs: np.ndarray) -> None:
+        cap = len(self._ring)
+        tail = max_abs[-cap:]
+        at = (self._seen + len(max_abs) - len(tail) + np.arange(len(tail))) % cap
+        self._ring[at] = tail
+        self._seen += len(max_abs)
+
+    def figures(self, end: int) -> SegmentFigures:
+        """The figures of rounds start .. end (``end`` is the last folded round)."""
+        assert self.began and end == self.next - 1, "figures of rounds not folded in"
+        ts = tail_start(self.start, end)
+        if ts in self.max_from:
+            steady, rounds = float(self.max_from[ts]), end - ts + 1
+        else:
+            cap = len(self._ring)
+            rounds = min(end - ts + 1, cap, self._seen)
+            at = (self._seen - rounds + np.arange(rounds)) % cap
+            steady = float(np.max(self._ring[at]))
+        return SegmentFigures(
+            self.start,
+            end,
+            *self.first,
+            self.band,
+            self.final,
+            steady,
+            rounds,
+            0.0 if self.rise_plus is None else float(self.rise_plus),
+            0.0 if self.rise_minus is None else float(self.rise_minus),
+            float(self.min_e_min),
+            self.far_start,
+            self.far_end,
+            dict(self.last_above),
+            {k0: float(v) for k0, v in self.max_from.items() if k0 <= end},
+        )
+
+
+def _top(a: float | None, b: float) -> float:
+    """The larger, NaN if either is (as ``np.max`` over both would give)."""
+    return b if a is None else np.maximum(a, b)
