@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 #: Rounds of max |e| kept for the steady tail of a segment that ends early.
-TAIL_RING = 65_536
+TAIL_RING = 16_384
 
 
 def tail_start(start: int, end: int) -> int:

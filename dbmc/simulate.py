@@ -61,7 +61,7 @@ def record_stride(rounds: int, n: int, budget_bytes: float) -> int:
 
 
 #: The error series may keep this many points whatever the budget.
-SERIES_MIN_POINTS = 4096
+SERIES_MIN_POINTS = sizes.SERIES_FLOOR
 #: Rounds buffered before they are folded into the figures and the series.
 CHUNK = 4096
 

@@ -4,8 +4,11 @@ key to change, instead of a MemoryError traceback or a machine swapping.
 
 Two checks: ``check_graph`` before the graph is built (generated graphs:
 nodes and edges follow from the graph keys) and ``check_run`` once its size
-is known (any graph, also a file): rounds × recorded state, the delay line,
-the swarm's hosts. The per-item costs are measured on CPython 3.11 with
+is known (any graph, also a file): the recorded states and error series
+(within ``run.record_budget_mb``: the reference simulator keeps nothing per
+round beyond it; a swarm's collector and recorder still do), the delay line,
+the swarm's hosts; and the rounds' stepping time, since a run of 10¹⁴
+rounds fits in memory now but would never end. The per-item costs are measured on CPython 3.11 with
 networkx 3 and rounded up: ``dbmc simulate`` on a 10⁶-node line peaked at
 1.85 GB resident (1,850 B a node with its edge), the bench's 200,000-node
 RGG (1.25 million edges) at 951 MB. They are estimates for refusing the
@@ -80,18 +83,27 @@ def run_items(
 ) -> list[Item]:
     """The run's own allocations beyond the graph (``procs`` None: the
     reference simulator; else a swarm of ``procs`` host processes)."""
-    items = [
-        Item(
-            f"per-round series ({count(rounds)} rounds × {series_bytes_per_round:g} B)",
-            rounds * series_bytes_per_round,
-            "run.duration / run.dt",
-        ),
-        Item(
-            "recorded states",
-            min(budget_bytes, (rounds + 1) * nodes * 8) + 2 * nodes * 8,
-            "run.record_budget_mb",
-        ),
-    ]
+    states = min(budget_bytes, (rounds + 1) * nodes * 8)
+    items = [Item("recorded states", states + 2 * nodes * 8, "run.record_budget_mb")]
+    if procs is None:
+        # The error series take what the states leave of the budget (a floor
+        # of points whatever the budget), the segments' figures a fixed amount.
+        room = max(SERIES_FLOOR * SERIES, budget_bytes - states)
+        items.append(
+            Item(
+                "error series and segment figures",
+                min((rounds + 1) * SERIES, room) + FIGURES,
+                "run.record_budget_mb",
+            )
+        )
+    else:
+        items.append(
+            Item(
+                f"per-round series ({count(rounds)} rounds × {series_bytes_per_round:g} B)",
+                rounds * series_bytes_per_round,
+                "run.duration / run.dt",
+            )
+        )
     if procs is None:
         items.append(
             Item(
@@ -142,9 +154,25 @@ def human(b: float) -> str:
     return f"{b:.0f} B"
 
 
-#: Bytes per round of the per-round error series a run keeps (``max_e``,
-#: ``min_e``) and derives when it is checked (times, V+, V−, max |e|).
+#: Bytes per point of the error series a run keeps (``max_e``, ``min_e``)
+#: and derives when it is written (times, V+, V−, max |e|): per round in a
+#: swarm's collector and recorder; per point in ``dbmc.simulate``, one per
+#: round while they fit in the budget.
 SERIES = 56
+#: Points the reference simulator's series may keep whatever the budget
+#: (``dbmc.simulate.SERIES_MIN_POINTS``), and what its figures take: the
+#: buffered rounds (3 × 4,096 × 8 B), the steady tail's ring
+#: (``dbmc.segstats.TAIL_RING`` × 8 B, with its index while read) and a few
+#: numbers per segment.
+SERIES_FLOOR = 4096
+FIGURES = 2**20
+#: Less than the time a reference round takes (measured on the shared 2-core
+#: machine: 35 µs a round of a 3-node line, plus its nodes' and slots' work),
+#: and the longest run let start: one that would take more than a year is a
+#: hang, not a run.
+ROUND_S = 10e-6
+SLOT_S = 1e-9
+MAX_STEPPING_S = 365 * 86400.0
 
 
 def rounds_of(duration: float, dt: float) -> float:
@@ -183,3 +211,17 @@ def check_scenario_run(sc: Scenario, nodes: int, edges: int, limit: float, procs
     items = graph_items(nodes, edges, "the graph", "the graph's size")
     items += run_items(nodes, edges, rounds, r.record_budget_mb * 1e6, d_max, procs, SERIES)
     check(items, limit)
+    check_stepping(rounds, nodes, edges)
+
+
+def check_stepping(rounds: float, nodes: int, edges: float) -> None:
+    """Refuse a run whose rounds would take more than ``MAX_STEPPING_S`` to
+    step at the least time a round takes (its memory no longer grows with
+    its length, so that is what makes it impossible)."""
+    s = rounds * (ROUND_S + (nodes + 2 * edges) * SLOT_S)
+    if s > MAX_STEPPING_S:
+        years = s / (365 * 86400.0)
+        raise DbmcError(
+            f"run.duration / run.dt = {count(rounds)} rounds would take at least {years:.3g} years to "
+            f"step ({ROUND_S * 1e6:g} µs a round at the least); lower run.duration / run.dt"
+        )

@@ -97,6 +97,7 @@ def write_npz(path: Path, p: Prepared, res: Result, s: dict[str, Any]) -> None:
             v_plus=res.v_plus,
             v_minus=res.v_minus,
             max_abs=res.max_abs,
+            series_block=np.int64(res.block),
             rec_rounds=res.rec_rounds,
             rec_times=res.rec_rounds * res.dt,
             rec_x=res.rec_x,
@@ -146,10 +147,10 @@ def figure(p: Prepared, res: Result, s: dict[str, Any]) -> Any:
     g = res.gain
     d = res.segments[0].truth.diameter
     if isinstance(g, PPT):
-        bound = checks.ppt_bound(d, g.delta, float(res.max_e[0]))
+        bound = checks.ppt_bound(d, g.delta, res.e_max0)
         start = (d - 1) * g.Ts
         label = f"PPT bound (D−1)δ/(1+δ)·e_max(0) = {bound:.3g}"
-        first_end = float(res.times[res.segments[0].end])  # the theorem speaks of the first segment only
+        first_end = res.segments[0].end * res.dt  # the theorem speaks of the first segment only
         if start < first_end:
             label += f", from t = {start:g} s"
             a2.hlines(bound, start, first_end, colors="r", linestyles="--", lw=1.5, label=label)
@@ -182,7 +183,7 @@ def figure(p: Prepared, res: Result, s: dict[str, Any]) -> Any:
     if s["settle_time"] is not None:
         # A marker on the curve, drawn over every line: at PT it coincides
         # with the T̄ line, which a vertical line of its own would hide behind.
-        k = min(round(s["settle_time"] / res.dt), len(res.max_abs) - 1)
+        k = min(round(s["settle_time"] / res.dt) // res.block, len(res.max_abs) - 1)
         a2.plot(
             s["settle_time"],
             max(float(res.max_abs[k]), 1e-17),

@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     with tqdm(
         total=p.rounds, unit="round", desc="simulate", disable=args.no_progress or None, leave=False
     ) as bar:
-        res = reference(p, progress=lambda k: bar.update(k - bar.n))
+        res = reference(p, progress=lambda k: bar.update(k - bar.n), band=args.band)
     s = summary.summary(p, res, args.band)
     if args.out:
         report.write_npz(args.out, p, res, s)

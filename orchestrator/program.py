@@ -159,6 +159,7 @@ def launch(args: argparse.Namespace, p: Prepared) -> tuple[Outcome, Path | None]
         router_window=net.ROUTER_WINDOW_S if args.router_window is None else args.router_window,
         on_host_failure=args.on_host_failure,
     )
+    opts.band = args.band  # the trajectory measures the settle time into it as the rounds come
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         with tqdm(

@@ -120,6 +120,7 @@ class Options:
     router_window: float = net.ROUTER_WINDOW_S  # a --connect router may be away this long
     progress: Callable[[int, int], None] | None = None  # (rounds complete, rounds)
     on_host_failure: str = "continue"  # continue: a dead host's agents are killed; stop: the run fails
+    band: float | None = None  # a settle band the summary measures besides the default ones
 
 
 @dataclass
@@ -172,6 +173,8 @@ class Swarm:
             sc.run.record_budget_mb * 1e6,
             bounds,
             p.faults,
+            opts.band,
+            p.x0,
         )
         # The rule of orchestrator.collector: digests only when the run can see no fault.
         self.by_digest = not p.faults and opts.on_host_failure == "stop"

@@ -21,6 +21,7 @@ Entities (timelines ``sim``, a duration in sim seconds, and ``round``):
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import shutil
@@ -191,7 +192,7 @@ class RerunStream:
         self.rec.set_sinks(*self._sinks(sinks), default_blueprint=blueprint(self.pos is not None, unit, live))
         self.rec.send_recording_name(run)
         self._static(edges)
-        self.lags: list[np.ndarray] = []
+        self.lags = LagStats()
         self._sent: queue.Queue[tuple[np.ndarray, np.ndarray] | None] = queue.Queue()
         self._flusher = threading.Thread(target=self._flush_loop, name="rerun-flush", daemon=True)
         self._flusher.start()
@@ -306,7 +307,7 @@ class RerunStream:
                 self.rec.flush(timeout_sec=30.0)
                 t = np.concatenate([i[0] for i in items])
                 lag = time.monotonic() - np.concatenate([i[1] for i in items])
-                self.lags.append(lag)
+                self.lags.add(lag)
                 self.rec.send_columns(
                     "recorder/lag", [rr.TimeColumn("sim", duration=t)], rr.Scalars.columns(scalars=lag)
                 )
@@ -320,10 +321,7 @@ class RerunStream:
             self._flusher.join(timeout=60)
 
     def lag_stats(self) -> dict[str, float | None]:
-        lags = np.concatenate(self.lags) if self.lags else np.zeros(0)
-        if not len(lags):
-            return {"rerun_lag_max_s": None, "rerun_lag_p99_s": None}
-        return {"rerun_lag_max_s": float(lags.max()), "rerun_lag_p99_s": float(np.quantile(lags, 0.99))}
+        return self.lags.stats()
 
     def event(self, t: float, text: str, level: str = "INFO") -> None:
         self.rec.set_time("sim", duration=t)
@@ -352,6 +350,46 @@ class RerunStream:
                 os.killpg(self._viewer.pid, 9)
                 self._viewer.wait(timeout=5)
         self._viewer = None
+
+
+class LagStats:
+    """The rerun lags of a recording in fixed memory, however long it runs:
+    count, exact largest and smallest, and a histogram of ``BINS``
+    logarithmic bins from ``LO`` to ``HI`` seconds, each ``RATIO`` wide. A
+    quantile is numpy's (linear between the order statistics around it) with
+    each order statistic taken at its bin's geometric middle, clamped to the
+    exact extremes: within 0.5% (√RATIO − 1) of the exact figure for lags
+    from 1 µs to 10⁴ s, within 1 µs below."""
+
+    LO, HI, RATIO = 1e-6, 1e4, 1.01
+    BINS = math.ceil(math.log(HI / LO) / math.log(RATIO))
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS, dtype=np.int64)
+        self.n = 0
+        self.lo, self.hi = math.inf, -math.inf
+
+    def add(self, lags: np.ndarray) -> None:
+        if not len(lags):
+            return
+        with np.errstate(divide="ignore"):
+            i = np.floor(np.log(np.maximum(lags, 0.0) / self.LO) / math.log(self.RATIO))
+        np.add.at(self.counts, np.clip(i, 0, self.BINS - 1).astype(np.int64), 1)
+        self.n += len(lags)
+        self.lo, self.hi = min(self.lo, float(lags.min())), max(self.hi, float(lags.max()))
+
+    def quantile(self, q: float) -> float:
+        assert self.n, "no lag measured"
+        h = (self.n - 1) * q
+        j = math.floor(h)
+        at = np.searchsorted(np.cumsum(self.counts), [j, min(j + 1, self.n - 1)], side="right")
+        mid = np.clip(self.LO * self.RATIO ** (at + 0.5), self.lo, self.hi)
+        return float(mid[0] + (h - j) * (mid[1] - mid[0]))
+
+    def stats(self) -> dict[str, float | None]:
+        if not self.n:
+            return {"rerun_lag_max_s": None, "rerun_lag_p99_s": None}
+        return {"rerun_lag_max_s": self.hi, "rerun_lag_p99_s": self.quantile(0.99)}
 
 
 class LiveView:
