@@ -10,8 +10,8 @@ their round by the rules of that module: closed slots are fed ``inf`` to
 the same kernel, nodes that do not step keep their state (NaN once killed).
 Every fault starts a segment whose truth is that of the live graph
 (``dbmc.faults.live_truth``); its error metrics leave out killed, frozen and
-unreachable nodes, and the smallest state of the unreachable ones is kept
-per round (``far_min``: their count-to-infinity growth).
+unreachable nodes, and the smallest state of the unreachable ones is
+followed (its value at the segment's ends: their count-to-infinity growth).
 
 Recording, in memory that does not grow with the run's length: per round,
 the largest and smallest error are folded into each segment's figures
@@ -362,7 +362,8 @@ class Trajectory:
         self.block = series_block(rounds, topo.n, budget_bytes)
         self._s_max = np.full(rounds // self.block + 1, -np.inf)
         self._s_min = np.full(rounds // self.block + 1, np.inf)
-        self._buf = np.empty((3, min(CHUNK, rounds + 1)))  # max_e, min_e, far_min of unfolded rounds
+        # Rounds not folded in yet: max_e, min_e, the smallest unreachable state.
+        self._buf = np.empty((3, min(CHUNK, rounds + 1)))
         self._n_buf = 0
         self._ring = min(segstats.TAIL_RING, rounds + 1)
         self.by_round: dict[int, list[Event]] = {}
@@ -494,7 +495,7 @@ class Trajectory:
         (``recorder.info``). ``x``: round k's states if known, kept when k is a
         recorded round; without them that row of ``rec_x`` (and x(0) at round
         0) stays NaN, for the caller to fill. Fault segments' unreachable
-        growth (``far_min``) is not known."""
+        growth (their smallest state) is not known."""
         self.enter(k)
         self._keep(k, x)
         self._push(max_e, min_e, np.nan)
