@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import tracemalloc
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,7 @@ from dbmc import checks, scenario, summary
 from dbmc.gains import PPT, PT, Nominal
 from dbmc.segstats import SegmentTracker
 from dbmc.simulate import Result, Trajectory, reference
+from dbmc_cli.main import main
 from recorder.stream import LagStats
 
 
@@ -244,6 +246,18 @@ def test_streamed_summary_is_the_whole_series_one(name: str, band: float | None)
     tight = reference(small, band=band)
     assert tight.block > 1 or tight.rounds < 4096
     assert same(summary.summary(small, tight, band), summary.summary(p, res, band))
+
+
+def test_simulate_band_option_is_measured_as_the_rounds_come(tmp_path: Path) -> None:
+    out = tmp_path / "r.npz"
+    line = ["--set", "graph.kind='line'", "--set", "graph.n=6", "--duration", "20"]
+    assert main(["simulate", *line, "--band", "0.5", "--out", str(out), "--no-progress"]) == 0
+    with np.load(out) as z:
+        s = json.loads(str(z["summary"]))
+        assert int(z["series_block"]) == 1
+        want = checks.settle_time(z["times"], z["max_abs"], 0.5)
+    assert s["band"] == 0.5 and s["settle_time"] == want
+    assert 0.0 < want < 20.0
 
 
 def test_a_segment_cut_by_an_announced_fault_and_a_partial_run() -> None:
