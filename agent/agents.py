@@ -231,6 +231,16 @@ class AgentSet:
         self.apply_events(0)
         self.apply_faults(0)
 
+    def begin_at(self, r: int) -> None:
+        """Enter round r without stepping to it (a rejoining host, whose
+        agents all restart at r): every round's events and faults up to r,
+        so the restart states are set and the fault state is that of round r."""
+        for k in range(r + 1):
+            self.apply_events(k)
+            self.apply_faults(k)
+        self.k = r
+        self.expect = self._next_after(np.arange(len(self.cfg.senders)))
+
     def step_lockstep(self) -> None:
         """One lockstep round (``ready()`` must hold)."""
         if self.fstate is not None:
@@ -264,6 +274,9 @@ class AgentSet:
             if f.spec.state == "last":
                 now = self.x[loc]
                 self.x[loc] = np.where(np.isnan(now), self.last[loc], now)
+            elif isinstance(f.spec.state, tuple):  # the values themselves (a rejoin's restart)
+                given_ids = dict(f.spec.state)
+                self.x[loc] = [given_ids[self.cfg.ids[j]] for j in loc.tolist()]
             else:
                 given = self.cfg.restarts[f] if self.cfg.restarts is not None else {}
                 self.x[loc] = [given[n] for n in f.nodes[here].tolist()]
@@ -273,13 +286,16 @@ class AgentSet:
 
     def announce(self, spec: FaultSpec, k: int) -> bool:
         """A fault announced during the run: the crash and kill of a dead
-        host's agents (``dbmc.faults.crash_faults``). Its crash round may be
+        host's agents (``dbmc.faults.crash_faults``), or their restart when
+        the host rejoins (``dbmc.faults.rejoin_restart``). Its crash round may be
         behind this host's round: a crash changes only what a receiver waits
         for (no sender round after it comes), so it is taken in now; the kill
-        round is ahead (the orchestrator chose it so). Returns False for a
+        and restart rounds are ahead (the orchestrator chose them so: the
+        restart's by holding every host first). Returns False for a
         fault already known (a scheduled one announced as it took effect)."""
         known = self.schedule.faults if self.schedule is not None else ()
-        if spec.kind not in ("crash", "kill") or any(f.spec == spec and f.round == k for f in known):
+        dynamic = ("crash", "kill", "restart")
+        if spec.kind not in dynamic or any(f.spec == spec and f.round == k for f in known):
             return False
         assert self.cfg.owned is not None, "announced faults need the host's slots (HostFaults)"
         nodes = np.array([self.index_of[n] for n in spec.nodes if n in self.index_of], dtype=np.int64)

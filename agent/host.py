@@ -2,19 +2,28 @@
 
     python -m agent --connect tcp/127.0.0.1:7447 --run demo --host h0
     python -m agent --connect tcp/127.0.0.1:7447 --run demo --host auto
+    python -m agent --connect tcp/127.0.0.1:7447 --run demo --host h1 --rejoin
 
 1. Join the router; with ``--host auto`` claim a free slice on
    ``ctrl/claim`` (the orchestrator gives each one once); query this host's
    slice of the run config (``ctrl/config?host=<H>``), compiled by
-   ``dbmc.runconfig.HostConfig``.
+   ``dbmc.runconfig.HostConfig``. With ``--rejoin`` (a new process for a
+   host the orchestrator declared dead) ask on ``ctrl/rejoin?host=<H>``
+   instead: the answer (``Rejoin``) is the slice, whose schedule has the
+   restart of every agent here at round R with its state, and R; enter
+   round R at once (``AgentSet.begin_at``).
 2. Declare one publisher per agent on ``state/<node>``; one subscriber per
    neighbour on another host, on that neighbour's key, and one on ``state/*``
    for the session's own samples (its agents' states, handed over by Zenoh
    inside the process); subscribers on ``ctrl/start``, ``ctrl/stop`` and
    ``event/*`` (a dead host's agents are announced there as crash and kill
-   faults: ``AgentSet.announce``), and a liveliness token per agent on
-   ``alive/<node>``.
-3. On ``ctrl/start``: publish round 0, then step the agents
+   faults: ``AgentSet.announce``), a queryable on ``host/<H>/hold`` (a
+   rejoin's barrier: stop stepping after the current round and reply with
+   it, until the restart is announced or ``?release``), and a liveliness
+   token per agent on ``alive/<node>``.
+3. On ``ctrl/start`` (rejoining: on the ``event/restart`` of its agents,
+   which the orchestrator publishes once their tokens are up): publish
+   round 0 (rejoining: round R), then step the agents
    (``agent.agents.AgentSet``: the kernel, the inbox ring, both clocks) from
    the states received over Zenoh, in ``lockstep`` or ``realtime``.
    After each round, if its slice asks for digests, the round goes into the
@@ -65,7 +74,18 @@ from agent.agents import AgentSet
 from agent.digest import Digester
 from dbmc import faults, keys
 from dbmc.errors import DbmcError
-from dbmc.messages import Claim, Event, HostSlice, HostStats, MessageError, Start, Stop
+from dbmc.messages import (
+    REJOIN_LATER,
+    Claim,
+    Event,
+    Held,
+    HostSlice,
+    HostStats,
+    MessageError,
+    Rejoin,
+    Start,
+    Stop,
+)
 from dbmc.runconfig import HostConfig
 from net import security
 
@@ -75,6 +95,8 @@ START, STOP, SIGNAL, GONE, STRANGER, EVENT = -1, -2, -3, -4, -5, -6
 FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT = -7, -8, -9
 #: The orchestrator's token back, the recorder's up or gone.
 BACK, RECORDER_UP, RECORDER_DOWN = -10, -11, -12
+#: A query on host/<H>/hold waits in ``Host.holds``.
+HOLD = -13
 
 #: The orchestrator's token gone this long while the router is there: the
 #: orchestrator is gone (its token and the router's may come back apart).
@@ -100,6 +122,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         required=True,
         metavar="H",
         help="host id given by the orchestrator, e.g. h0; auto: claim a free one (launch --external-hosts)",
+    )
+    p.add_argument(
+        "--rejoin",
+        action="store_true",
+        help="a new process for host H, which the orchestrator declared dead: rejoin the run (its "
+        "agents restart at a round the orchestrator picks; lockstep only)",
     )
     p.add_argument(
         "--config-timeout",
@@ -170,6 +198,10 @@ class Host:
         self.puts: list[tuple[int, Any]] = []
         self.stats_pub: Any = None
         self.cpu_start = time.process_time()  # reset on ctrl/start: stats count the run's CPU
+        self.holds: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
+        self.held = False  # a rejoin's barrier: no step until the restart (or a release)
+        self.rejoin_round: int | None = None  # rejoining: the round its agents restart at
+        self.restarted = False  # rejoining: the orchestrator announced that restart
 
     # -- Zenoh side: callbacks only enqueue -----------------------------------
     def declare(self) -> list[Any]:
@@ -206,6 +238,7 @@ class Host:
         self.stats_pub = s.declare_publisher(keys.host(run, self.host_id, "stats"), **net.RELIABLE)
         self.digest_pub = s.declare_publisher(keys.host(run, self.host_id, "digest"), **net.RELIABLE)
         held += [self.stats_pub, self.digest_pub]
+        held.append(s.declare_queryable(keys.hold(run, self.host_id), self._on_hold))
         # Tokens last: once the orchestrator sees them, everything above is in place.
         held.extend(s.liveliness().declare_token(keys.alive(run, nid)) for nid in self.cfg.ids)
         return held
@@ -223,6 +256,10 @@ class Host:
             self.inbox.put((code if ours else foreign, sample.payload.to_bytes()))
 
         return on
+
+    def _on_hold(self, query: zenoh.Query) -> None:
+        self.holds.put(query)
+        self.inbox.put((HOLD, b""))
 
     def _on_orchestrator(self, sample: zenoh.Sample) -> None:
         self.inbox.put((GONE if sample.kind == zenoh.SampleKind.DELETE else BACK, b""))
@@ -321,6 +358,11 @@ class Host:
                 return
             if spec is not None:
                 self.agents.announce(spec, ev.round)
+                if spec.kind == "restart":
+                    self.held = False
+                    self.restarted |= ev.round == self.rejoin_round
+        elif code == HOLD:
+            self._answer_holds()
         elif code == SIGNAL:
             raise Stopped("interrupted")
         elif code == GONE:
@@ -334,6 +376,25 @@ class Host:
             self.back_at = time.monotonic()
         elif code in (RECORDER_UP, RECORDER_DOWN):
             self.recorder_up = code == RECORDER_UP
+
+    def _answer_holds(self) -> None:
+        """Queries on host/<H>/hold, answered here (between steps, so the
+        round is the one this host holds at): the orchestrator's hold or
+        release; anyone else's is refused and counted."""
+        while True:
+            try:
+                query = self.holds.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                if not net.sent_by(query, self.orchestrator):
+                    self.foreign_ctrl += 1
+                    query.reply_err(f"host {self.host_id}: only the run's orchestrator may hold it")
+                    continue
+                self.held = "release" not in query.parameters
+                query.reply(keys.hold(self.run, self.host_id), Held(self.host_id, self.agents.k).encode())
+            finally:
+                query.drop()  # the final reply now, not when the object is collected
 
     # -- the loop -----------------------------------------------------------
     def wait_start(self, timeout: float) -> Start:
@@ -366,14 +427,30 @@ class Host:
                 self.digest_pub.put(msg.encode())
             self._digest_at = now
 
-    def run_lockstep(self) -> None:
+    def wait_restart(self, timeout: float) -> None:
+        """Rejoining: pump until the orchestrator announced this host's restart."""
+        deadline = time.monotonic() + timeout
+        while not self.restarted:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DbmcError(
+                    f"host {self.host_id}: no event/restart of its agents at round {self.rejoin_round} on "
+                    f"{keys.event(self.run, 'restart')} within {timeout:g} s"
+                )
+            self.pump(min(left, 1.0))
+        self.cpu_start = time.process_time()
+
+    def run_lockstep(self, begun: bool = False) -> None:
+        """Step to the last round; ``begun``: the agents already entered
+        their first round (a rejoin: ``AgentSet.begin_at``)."""
         agents, rounds = self.agents, self.cfg.rounds
-        agents.begin()
+        if not begun:
+            agents.begin()
         agents.publish(self.puts)
-        self.digest(0, None)
+        self.digest(agents.k, None)
         while agents.k < rounds:
             stuck = time.monotonic()
-            while self.recovering or not agents.ready():
+            while self.recovering or self.held or not agents.ready():
                 self.pump(RESEND_S / 4)
                 self._recover()
                 stuck = self._resend_if_stuck(stuck)
@@ -488,6 +565,28 @@ def claim_host(session: zenoh.Session, run: str, timeout: float) -> str:
     )
 
 
+def fetch_rejoin(session: zenoh.Session, run: str, host_id: str, timeout: float) -> tuple[Rejoin, str | None]:
+    """The orchestrator's answer to this host's rejoin, and its session id.
+    A refusal that may pass (``REJOIN_LATER``: its death not yet seen, its
+    kill not yet in effect) is asked again until ``timeout``; any other is a
+    ``DbmcError`` with the orchestrator's reason."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return net.fetch_from(
+                session,
+                keys.rejoin_selector(run, host_id),
+                Rejoin.decode,
+                max(0.1, deadline - time.monotonic()),
+                f"host {host_id}: no answer to its rejoin",
+                "is dbmc launch running this run?",
+            )
+        except DbmcError as exc:
+            if not str(exc).endswith(REJOIN_LATER) or time.monotonic() > deadline:
+                raise
+        time.sleep(0.2)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m agent", description=__doc__.split("\n\n")[0])
     add_arguments(p)
@@ -503,24 +602,38 @@ def run(args: argparse.Namespace) -> int:
     t_begin = time.monotonic()
     if args.host == "auto" and args.secure is not None:
         raise DbmcError("--host auto: a secure host needs its own certificate; give its id (--host H0)")
+    if args.host == "auto" and args.rejoin:
+        raise DbmcError("--rejoin: name the dead host that rejoins (--host H), not auto")
     sec = security.of(args.secure, args.host)
     with net.open_client(args.connect, args.config_timeout, secure=sec) as session:
         if args.host == "auto":
             args.host = claim_host(session, args.run, args.config_timeout)
-        piece, orchestrator = fetch_config(session, args.run, args.host, args.config_timeout)
+        rejoin = None
+        if args.rejoin:
+            rejoin, orchestrator = fetch_rejoin(session, args.run, args.host, args.config_timeout)
+            piece = rejoin.slice
+        else:
+            piece, orchestrator = fetch_config(session, args.run, args.host, args.config_timeout)
         cfg = HostConfig.from_slice(piece)
         host = Host(session, args.run, args.host, cfg, orchestrator, args.router_window)
         cfg = host.cfg
+        if rejoin is not None:
+            host.rejoin_round = rejoin.round
+            host.agents.begin_at(rejoin.round)  # before the subscribers: states arrive for round R on
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, host.on_signal)
         held = host.declare()
         reason = "done"
         try:
-            start = host.wait_start(args.start_timeout)
-            if cfg.clock == "lockstep":
-                host.run_lockstep()
+            if rejoin is not None:
+                host.wait_restart(args.start_timeout)
+                host.run_lockstep(begun=True)
             else:
-                host.run_realtime(start.t0)
+                start = host.wait_start(args.start_timeout)
+                if cfg.clock == "lockstep":
+                    host.run_lockstep()
+                else:
+                    host.run_realtime(start.t0)
         except Stopped as stop:
             reason = stop.reason
         host.stats_pub.put(host.stats(reason, time.monotonic() - t_begin).encode())

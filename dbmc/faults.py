@@ -836,3 +836,32 @@ def crash_faults(
     out = [FaultSpec(k * dt, "crash", tuple(ids)) for k, ids in sorted(by_round.items())]
     everyone = tuple(topo_ids[i] for i in sorted(last))
     return [*out, FaultSpec(kill_round * dt, "kill", everyone)]
+
+
+def rejoin_restart(
+    topo: Topology,
+    schedule: FaultSchedule,
+    sources: Sequence[str],
+    nodes: np.ndarray,
+    k: int,
+    dt: float,
+    state: str,
+) -> tuple[FaultSpec, str]:
+    """The restart at round k of a rejoining host's agents ``nodes``, with
+    their states given: drawn as a scheduled restart with ``state``
+    (``overestimate`` or ``uniform``, the run's ``[initial]`` draw; an
+    overestimate becomes uniform when one of them has no path to a live
+    source) against the live truth at round k (``sources`` in force), then
+    written as a per-node table, so a recording of it replays exactly.
+    Returns the restart and the state it was drawn with."""
+    ids = tuple(topo.ids[i] for i in nodes.tolist())
+    f = Fault(FaultSpec(k * dt, "restart", ids, state=state), k, nodes, np.zeros(0, dtype=np.int64))
+    faults = tuple(sorted([*schedule.faults, f], key=lambda g: g.round))
+    fs = FaultState(FaultSchedule(faults, schedule.draw), topo)
+    for j in range(k + 1):
+        fs.apply(j)
+    x_star = live_truth(topo, sources, fs).x_star
+    if state != "uniform" and not np.isfinite(x_star[nodes]).all():
+        return rejoin_restart(topo, schedule, sources, nodes, k, dt, "uniform")
+    values = fs.restart_values(f, x_star, np.full(len(nodes), np.nan))
+    return FaultSpec(k * dt, "restart", ids, state=tuple(zip(ids, values.tolist(), strict=True))), state

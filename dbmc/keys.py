@@ -5,6 +5,8 @@
                                    ?host=H that host's slice
     dbmc/<run>/ctrl/claim          orchestrator's queryable: a free host slice for
                                    a ``--host auto`` host (each answered once)
+    dbmc/<run>/ctrl/rejoin         orchestrator's queryable: ?host=H, a dead host's
+                                   new process asks to rejoin (its slice, the restart round)
     dbmc/<run>/ctrl/start          start signal
     dbmc/<run>/ctrl/stop           stop signal
     dbmc/<run>/ctrl/orchestrator   liveliness token of the orchestrator
@@ -12,6 +14,8 @@
     dbmc/<run>/alive/<node>        liveliness token of each agent
     dbmc/<run>/host/<host>/stats   an agent host's stats
     dbmc/<run>/host/<host>/digest  a host's per-round digests (what the orchestrator follows)
+    dbmc/<run>/host/<host>/hold    a host's queryable: stop stepping after the current round
+                                   and reply with it (a rejoin's barrier); ?release: go on
     dbmc/<run>/truth               ground truth of a source set (with the round it applies from)
     dbmc/<run>/recorder/alive      liveliness token of the run's recorder
     dbmc/<run>/recorder/<what>     what the recorder adds to a recording (topology, errors, rejected, gap)
@@ -56,13 +60,23 @@ def node_of_alive_key(key: str) -> str:
 
 
 def ctrl(run: str, what: str) -> str:
-    """``what`` is one of config, claim, start, stop, orchestrator."""
+    """``what`` is one of config, claim, rejoin, start, stop, orchestrator."""
     return f"{ROOT}/{run}/ctrl/{what}"
 
 
 def config_selector(run: str, host_id: str) -> str:
     """The selector of one host's slice on the config queryable."""
     return f"{ROOT}/{run}/ctrl/config?host={host_id}"
+
+
+def rejoin_selector(run: str, host_id: str) -> str:
+    """The selector a dead host's new process asks on to rejoin the run."""
+    return f"{ROOT}/{run}/ctrl/rejoin?host={host_id}"
+
+
+def hold(run: str, host_id: str, release: bool = False) -> str:
+    """The selector of a host's hold queryable (``release``: let it go on)."""
+    return f"{ROOT}/{run}/host/{host_id}/hold" + ("?release" if release else "")
 
 
 def under(run: str, rel: str) -> str:

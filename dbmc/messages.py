@@ -13,6 +13,8 @@ sends another is one of these frozen dataclasses:
     Digest          host/<H>/digest              a burst of rounds of one host's agents:
                                                  error extremes, sampled states
     Claim           ctrl/claim (a reply)         the slice a ``--host auto`` host gets
+    Rejoin          ctrl/rejoin (a reply)        a dead host's slice and its restart round
+    Held            host/<H>/hold (a reply)      the round a held host stopped after
 
 Each has ``encode() -> bytes`` and ``decode(bytes)``. ``decode`` checks every
 field (type, range, finite, size) and the exact field set, and raises
@@ -556,8 +558,12 @@ class HostSlice:
 
     @staticmethod
     def decode(data: bytes) -> HostSlice:
+        return HostSlice.from_obj(_load(data, "host slice"))
+
+    @staticmethod
+    def from_obj(obj: Any) -> HostSlice:
         d = _fields(
-            _load(data, "host slice"),
+            obj,
             "",
             ("format", "run", "gain", "dt", "rounds", "clock", "speed", "absolute", "seed",
              "perturbation", "events", "agents", "truths", "sample_every", "digests"),
@@ -627,6 +633,47 @@ class Claim:
     def decode(data: bytes) -> Claim:
         d = _fields(_load(data, "claim"), "", ("host",))
         return Claim(_str(d["host"], "host"))
+
+
+#: How a refusal on ctrl/rejoin that may pass ends (the host is not yet
+#: declared dead, its kill not yet in effect, another host rejoining): the
+#: rejoining host asks again until its ``--config-timeout``.
+REJOIN_LATER = "ask again in a moment"
+
+
+@dataclass(frozen=True)
+class Rejoin:
+    """The orchestrator's answer to a dead host's new process: its slice
+    (its schedule holds the restart fault, with the restart states) and the
+    round ``round`` its agents restart at."""
+
+    round: int
+    slice: HostSlice
+
+    def encode(self) -> bytes:
+        return _dumps({"round": self.round, "slice": self.slice.to_obj()})
+
+    @staticmethod
+    def decode(data: bytes) -> Rejoin:
+        d = _fields(_load(data, "rejoin"), "", ("round", "slice"))
+        return Rejoin(_int(d["round"], "round", 0), HostSlice.from_obj(d["slice"]))
+
+
+@dataclass(frozen=True)
+class Held:
+    """A host's answer on ``host/<H>/hold``: it holds after round ``round``
+    (or, released, goes on from it)."""
+
+    host: str
+    round: int
+
+    def encode(self) -> bytes:
+        return _dumps({"host": self.host, "round": self.round})
+
+    @staticmethod
+    def decode(data: bytes) -> Held:
+        d = _fields(_load(data, "held"), "", ("host", "round"))
+        return Held(_str(d["host"], "host"), _int(d["round"], "round", 0))
 
 
 # -- start, stop --------------------------------------------------------------

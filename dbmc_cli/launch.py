@@ -83,6 +83,12 @@ def report_outcome(args: argparse.Namespace, p: Prepared, out: Outcome, record: 
                 f"{len(f['agents'])} agents crashed after rounds {[r - 1 for r in f['crash_rounds']]}, "
                 f"killed at round {f['kill_round']}; the run went on"
             )
+            rj = f.get("rejoin")
+            if rj:
+                print(
+                    f"  host {f['host']} rejoined ({rj['by']}): its agents restarted at round {rj['round']} "
+                    f"({rj['state']}), {rj['restart_s']:.2f} s after its death"
+                )
         if out.reason == "failed" and s is not None:
             print(f"  partial summary: the rounds assembled before the failure ({s['rounds']} rounds)")
         if out.recorder:

@@ -331,10 +331,16 @@ class Stamped:
         self.pub.undeclare()
 
 
-def sent_by(sample: zenoh.Sample, zid: str | None) -> bool:
-    """Whether ``sample`` is stamped (``Stamped``) by session ``zid``."""
+def sent_by(sample: zenoh.Sample | zenoh.Query, zid: str | None) -> bool:
+    """Whether ``sample`` (or a query) is stamped (``Stamped``, ``stamp``) by session ``zid``."""
     info = sample.source_info
     return zid is not None and info is not None and str(info.source_id.zid) == zid
+
+
+def stamp(pub: Stamped) -> zenoh.SourceInfo:
+    """Source info for a query of the session that declared ``pub`` (see ``sent_by``)."""
+    pub.sn += 1
+    return zenoh.SourceInfo(pub.pub.id, pub.sn)
 
 
 def fetch(

@@ -138,9 +138,14 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]]) -> dict[str, Any]:
         rules.append(
             _rule(f"alive-{h}", ["liveliness_token"], ["ingress"], [keys.alive(run, n) for n in nodes])
         )
+        # A rejoin's barrier: the orchestrator queries each host's hold.
+        rules.append(_rule(f"hold-{h}", ["declare_queryable", "reply"], ["ingress"], [keys.hold(run, h)]))
         subjects.append({"id": f"host-{h}", "cert_common_names": [h]})
         policies.append(
-            {"rules": ["members-read", "host-read", f"put-{h}", f"alive-{h}"], "subjects": [f"host-{h}"]}
+            {
+                "rules": ["members-read", "host-read", f"put-{h}", f"alive-{h}", f"hold-{h}"],
+                "subjects": [f"host-{h}"],
+            }
         )
     return {
         "enabled": True,

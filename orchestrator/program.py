@@ -61,6 +61,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="an agent host dies during the run: continue (its agents crash and are killed, "
         "announced as fault events; default) or stop (the run fails, with a partial summary)",
     )
+    s.add_argument(
+        "--restart-hosts",
+        action="store_true",
+        help="a host started here that died is started again (dbmc agent --rejoin) once its agents' "
+        "kill took effect: they restart at a round the orchestrator announces (event/restart); "
+        "lockstep, --on-host-failure continue",
+    )
     s.add_argument("--band", type=float, help="settle band for max |e| (default: the theorem's)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = p.add_argument_group("recorder (passed through to python -m recorder)")
@@ -135,6 +142,16 @@ def load(args: argparse.Namespace) -> Prepared:
     p = scenario_args.load(args, swarm=True)
     if p.faults and p.scenario.run.clock != "lockstep":
         raise DbmcError(faults.NO_REALTIME)
+    if args.restart_hosts:
+        if args.on_host_failure != "continue":
+            raise DbmcError("--restart-hosts brings dead hosts back: it needs --on-host-failure continue")
+        if args.external_hosts:
+            raise DbmcError(
+                "--restart-hosts restarts the hosts dbmc launch started; with --external-hosts start "
+                "dbmc agent --host H --rejoin yourself"
+            )
+        if p.scenario.run.clock != "lockstep":
+            raise DbmcError("--restart-hosts: a host rejoins only a lockstep run; use --clock lockstep")
     return p
 
 
@@ -158,6 +175,7 @@ def launch(args: argparse.Namespace, p: Prepared) -> tuple[Outcome, Path | None]
         restart_recorder=args.restart_recorder,
         router_window=net.ROUTER_WINDOW_S if args.router_window is None else args.router_window,
         on_host_failure=args.on_host_failure,
+        restart_hosts=args.restart_hosts,
     )
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:

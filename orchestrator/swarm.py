@@ -15,7 +15,13 @@
    only process that takes every state; else from every state) and announce
    timeline events and scheduled faults (``event/<kind>``) as they take effect.
    A host that dies meanwhile (``on_host_failure`` continue) becomes a crash
-   and a kill of its agents, announced at once (``_host_died``).
+   and a kill of its agents, announced at once (``_host_died``). Once the
+   kill took effect the host may rejoin (``_rejoin``): a new process for it
+   (``dbmc agent --rejoin``, or one started here with ``restart_hosts``)
+   asks on ``ctrl/rejoin``; every live host is held after its current round
+   (``host/<H>/hold``), the restart round R is after all of them and after
+   the kill, and once the new process's tokens are up its agents' restart
+   at R is announced on ``event/restart`` (which releases the holds).
    Watch the recorder like a host (its process, its token): gone, the run
    fails naming it and the states lost, unless ``recorder_optional``;
    ``restart_recorder`` starts a new one on the continuation file
@@ -57,10 +63,13 @@ from dbmc import keys, runconfig
 from dbmc.errors import DbmcError
 from dbmc.faults import PublishPlan
 from dbmc.messages import (
+    REJOIN_LATER,
     Claim,
     Event,
+    Held,
     HostStats,
     MessageError,
+    Rejoin,
     RunDescription,
     Start,
     Stop,
@@ -97,6 +106,9 @@ STALL_S = 5.0
 DRAIN_S = 0.25
 #: Seconds a realtime run starts after ctrl/start, so every host has it by t0.
 REALTIME_LEAD_S = 0.5
+#: A live host answers a rejoin's hold (``host/<H>/hold``) within this long
+#: (it answers between two steps, in milliseconds).
+HOLD_S = 5.0
 
 
 class SwarmFailed(Exception):
@@ -120,6 +132,7 @@ class Options:
     router_window: float = net.ROUTER_WINDOW_S  # a --connect router may be away this long
     progress: Callable[[int, int], None] | None = None  # (rounds complete, rounds)
     on_host_failure: str = "continue"  # continue: a dead host's agents are killed; stop: the run fails
+    restart_hosts: bool = False  # a host we started that died is started again with --rejoin
 
 
 @dataclass
@@ -133,8 +146,8 @@ class Outcome:
     run_s: float  # from ctrl/start to the last round assembled
     error: str = ""
     recorder: str = ""  # what the recorder printed
-    host_failures: list[dict[str, Any]] = field(default_factory=list)
-    published: int = 0  # states the hosts sent, dead hosts' included up to their death
+    host_failures: list[dict[str, Any]] = field(default_factory=list)  # a rejoined host's with "rejoin"
+    published: int = 0  # states every incarnation of every host sent, dead ones' up to their death
     recordings: list[str] = field(default_factory=list)  # the recording and its continuations
     notes: list[str] = field(default_factory=list)  # faults the run lived through
 
@@ -211,6 +224,15 @@ class Swarm:
         self.recorder_err: IO[bytes] | None = None
         self.endpoint = ""
         self.run_s = 0.0
+        # Rejoins (``_rejoin``): queries on ctrl/rejoin, answered on this thread.
+        self.rejoin_queries: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
+        self.following = False  # between ctrl/start and the last round: a host may rejoin
+        self.died_at: dict[str, float] = {}  # host -> when it was seen dead (monotonic)
+        self.rejoining: dict[str, dict[str, Any]] = {}  # host -> its restart, until its tokens are up
+        self.rejoined: list[dict[str, Any]] = []  # failures of hosts that came back, with "rejoin"
+        self.dead_published: dict[str, int] = {}  # host -> states of its dead incarnations
+        self.respawned: set[str] = set()  # dead hosts started again (restart_hosts)
+        self.retired: list[subprocess.Popen[bytes]] = []  # processes of dead incarnations
 
     # -- Zenoh callbacks: enqueue only --------------------------------------
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -246,6 +268,12 @@ class Swarm:
             query.reply_err(f"run {self.run_id}: all {len(self.hosts)} host slices are taken (--procs)")
         else:
             query.reply_err(f"run {self.run_id} starts its own hosts; launch it with --external-hosts")
+
+    def _on_rejoin(self, query: zenoh.Query) -> None:
+        """A dead host's new process asks to rejoin: answered by ``_rejoin``
+        on the run's thread (it holds the hosts and changes the schedule)."""
+        self.rejoin_queries.put(query)
+        self.ctrl.put(("rejoin", "", b""))
 
     def _on_truth(self, query: zenoh.Query) -> None:
         for msg in self.truths:
@@ -305,7 +333,7 @@ class Swarm:
             self.run_s,
             error,
             recorder,
-            list(self.failures.values()),
+            [*self.rejoined, *self.failures.values()],
             self._published(),
             [str(continuation(self.opts.record, k)) for k in range(self.recorder_part + 1)]
             if self.opts.record is not None
@@ -344,6 +372,7 @@ class Swarm:
         restarts = runconfig.restart_states(p)
         truths = truth_messages(p, self.traj)
         every = self.traj.stride if self.sampled else 0
+        self.truth_list, self.every = truths, every  # a rejoining host's slice is built later
         self.slices = {
             h: runconfig.host_slice(
                 p, run, [int(i) for i in hp.agents], truths, every, restarts, self.by_digest
@@ -368,6 +397,7 @@ class Swarm:
             lv.declare_subscriber(keys.recorder_alive(run), self._on_recorder, history=True),
             s.declare_queryable(keys.ctrl(run, "config"), self._on_config),
             s.declare_queryable(keys.ctrl(run, "claim"), self._on_claim),
+            s.declare_queryable(keys.ctrl(run, "rejoin"), self._on_rejoin),
             s.declare_queryable(keys.truth(run), self._on_truth),
             self.pub_truth,
             self.pub_start,
@@ -504,6 +534,7 @@ class Swarm:
         col, sub, rounds = self.collector, self.feed, self.p.rounds
         last_check = 0.0
         progressed = time.monotonic()
+        self.following = True
         while not col.done:
             before = col.next
             if not self._take(batch.drain(sub, BURST)):
@@ -517,9 +548,12 @@ class Swarm:
                 self._check_router(now)
                 self._check_recorder(now)
                 self._check_hosts(started=True)
+                self._check_rejoins(now)
+                self._restart_dead()
                 self._check_stalled(now - progressed)
                 if self.opts.progress is not None:
                     self.opts.progress(col.next, rounds + 1)
+        self.following = False
         self.run_s = time.monotonic() - self._t_start
         if self.opts.progress is not None:
             self.opts.progress(col.next, rounds + 1)
@@ -570,6 +604,8 @@ class Swarm:
                 self.malformed_stats += 1
         elif kind == "recorder":
             self.recorder_up = name == "up"
+        elif kind == "rejoin":
+            self._answer_rejoins()
 
     def _check_hosts(self, started: bool) -> None:
         """Fail, naming the host, if one died (exit code, or its tokens gone
@@ -584,7 +620,8 @@ class Swarm:
             gone = since is not None and h not in self.stats and now - since > GRACE_S
             if started and (dead or gone) and self.opts.on_host_failure == "continue":
                 why = exit_text(code) if dead else "lost its agents' liveliness tokens"
-                self._host_died(h, why, now if since is None else min(since, now))
+                self.died_at[h] = now if since is None else min(since, now)
+                self._host_died(h, why, self.died_at[h])
                 continue
             if code is not None and (code != 0 or not started):
                 raise SwarmFailed(
@@ -773,10 +810,204 @@ class Swarm:
             "published": int(col.seen[hp.agents].sum()),
         }
 
+    # -- a dead host rejoins ------------------------------------------------
+    def _answer_rejoins(self) -> None:
+        """Every rejoin query waiting: answered (a ``Rejoin`` or a refusal)
+        and finished at once."""
+        while True:
+            try:
+                query = self.rejoin_queries.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self._rejoin(query)
+            finally:
+                query.drop()
+
+    def _rejoin(self, query: zenoh.Query) -> None:
+        """Let host h's new process rejoin: refuse (one line, the reason)
+        or hold every live host, pick the restart round R after all of their
+        rounds and after the kill, draw its agents' restart states, and
+        answer with its slice (its schedule with that restart) and R. The
+        restart is announced once its tokens are up (``_check_rejoins``)."""
+        from dbmc.faults import Fault, FaultSchedule, rejoin_restart
+
+        h = query.parameters.get("host")
+        refusal = self._rejoin_refusal(h)
+        r = 0
+        if refusal is None:
+            assert h is not None
+            held, refusal = self._hold_hosts()
+            r = max([*held.values(), self.failures[h]["kill_round"]]) + 1
+            if refusal is None and r > self.p.rounds:
+                self._release(list(held))
+                refusal = (
+                    f"run {self.run_id} is past its last rounds: its live hosts are at round {r - 1} of "
+                    f"{self.p.rounds}; no round is left to restart host {h}'s agents at"
+                )
+        if refusal is not None:
+            if not refusal.endswith(REJOIN_LATER):
+                self.notes.append(f"refused a rejoin of host {h}: {refusal}")
+            query.reply_err(refusal)
+            return
+        assert h is not None
+        p, hp, dt = self.p, self.hosts[h], self.p.scenario.run.dt
+        sources = tuple(p.truth.sources)
+        for ev in p.events:
+            if ev.round <= r and ev.sources is not None:
+                sources = tuple(ev.sources)
+        state = "uniform" if p.scenario.initial.kind == "uniform" else "overestimate"
+        nodes = np.asarray(hp.agents, dtype=np.int64)
+        spec, state = rejoin_restart(p.topo, self.schedule, sources, nodes, r, dt, state)
+        fault = Fault(spec, r, nodes, np.zeros(0, dtype=np.int64))
+        schedule = FaultSchedule(
+            tuple(sorted([*self.schedule.faults, fault], key=lambda f: f.round)), self.schedule.draw
+        )
+        piece = runconfig.host_slice(
+            dataclasses.replace(p, faults=schedule), self.run_id, [int(i) for i in hp.agents],
+            self.truth_list, self.every, None, self.by_digest,
+        )
+        query.reply(query.key_expr, Rejoin(r, piece).encode())
+        self.rejoining[h] = {
+            "fault": fault,
+            "held": list(held),
+            "state": state,
+            "asked": time.monotonic(),
+        }
+
+    def _rejoin_refusal(self, h: str | None) -> str | None:
+        """Why host h cannot rejoin now (None: it may)."""
+        run = self.run_id
+        if h not in self.hosts:
+            return f"run {run} has no host {h!r}; its hosts: {', '.join(self.hosts)}"
+        if self.p.scenario.run.clock != "lockstep":
+            return f"run {run} runs the realtime clock; a host rejoins only a lockstep run"
+        if h not in self.failures and h in self.lost:
+            return f"host {h} of run {run} lost its agents' tokens, not yet declared dead; {REJOIN_LATER}"
+        if h not in self.failures:
+            return (
+                f"host {h} of run {run} is alive (the orchestrator has not declared it dead); "
+                f"only a dead host rejoins"
+            )
+        if self.rejoining:
+            # One at a time: a restart announced releases every hold.
+            return f"host {next(iter(self.rejoining))} is rejoining run {run} now; {REJOIN_LATER}"
+        if not self.following:
+            return f"run {run} is not running (it has ended or not started)"
+        kill = self.failures[h]["kill_round"]
+        if self.collector.next <= kill:
+            return (
+                f"the kill of host {h}'s agents at round {kill} has not taken effect yet (run {run} is "
+                f"at round {self.collector.next}); {REJOIN_LATER}"
+            )
+        if kill + 1 > self.p.rounds:
+            return f"run {run} is past its last rounds (its last is {self.p.rounds})"
+        return None
+
+    def _hold_hosts(self) -> tuple[dict[str, int], str | None]:
+        """Every live host holds after its current round: host -> that
+        round, and why not (a host that did not answer; those that did are
+        released again)."""
+        live = [h for h in self.hosts if h not in self.failures]
+        asked = {
+            h: self.session.get(keys.hold(self.run_id, h), source_info=net.stamp(self.pub_start),
+                                timeout=HOLD_S)
+            for h in live
+        }
+        held: dict[str, int] = {}
+        for h, replies in asked.items():
+            for reply in replies:
+                if reply.ok is not None:
+                    with contextlib.suppress(MessageError):
+                        held[h] = Held.decode(reply.ok.payload.to_bytes()).round
+        missing = [h for h in live if h not in held]
+        if not missing:
+            return held, None
+        self._release(list(held))
+        key = keys.hold(self.run_id, missing[0])
+        return {}, f"live host {missing[0]} did not answer on {key} within {HOLD_S:g} s; {REJOIN_LATER}"
+
+    def _release(self, hosts: list[str]) -> None:
+        """Held hosts go on (a rejoin that did not happen)."""
+        asked = [
+            self.session.get(keys.hold(self.run_id, h, release=True), source_info=net.stamp(self.pub_start),
+                             timeout=HOLD_S)
+            for h in hosts
+        ]
+        for replies in asked:
+            for _ in replies:
+                pass
+
+    def _check_rejoins(self, now: float) -> None:
+        """A rejoining host whose agents' tokens are all up: its restart is
+        announced (``_rejoined``); one that is not up in ``startup_timeout``
+        is given up (the holds released, the host still dead)."""
+        for h, rj in list(self.rejoining.items()):
+            if all(self.p.topo.ids[i] in self.alive for i in self.hosts[h].agents):
+                self._rejoined(h, rj, now)
+            elif now - rj["asked"] > self.opts.startup_timeout:
+                del self.rejoining[h]
+                self._release(rj["held"])
+                self.notes.append(
+                    f"host {h} did not rejoin: its agents' tokens were not all up within "
+                    f"{self.opts.startup_timeout:g} s of its rejoin (--startup-timeout)"
+                )
+
+    def _rejoined(self, h: str, rj: dict[str, Any], now: float) -> None:
+        """Host h is back: its restart joins the schedule, the trajectory and
+        the publish plan (as ``_host_died`` does for the crash and kill), then
+        ``event/restart`` is announced, which releases the held hosts; the
+        host is watched again, its dead incarnation's states kept."""
+        from dbmc.faults import FaultSchedule
+
+        p, col, fault = self.p, self.collector, rj["fault"]
+        assert isinstance(col, StateCollector)  # a host dies into faults only when followed from states
+        del self.rejoining[h]
+        self._dynamic.add(id(fault))
+        self.schedule = FaultSchedule(
+            tuple(sorted([*self.schedule.faults, fault], key=lambda f: f.round)), self.schedule.draw
+        )
+        self.traj.add_faults(self.schedule)
+        col.set_plan(PublishPlan(self.schedule, p.topo.n, p.rounds))
+        dt = p.scenario.run.dt
+        self._put_event(Event(fault.round, fault.round * dt, "restart", {"fault": fault.spec.to_entry()}))
+        record = self.failures.pop(h)
+        self.dead_published[h] = int(record["published"])
+        hp = self.hosts[h]
+        by = "--restart-hosts" if h in self.respawned else "dbmc agent --rejoin"
+        if hp.proc is not None and hp.proc.poll() is not None:  # the dead one; the new one is not ours
+            self.retired.append(hp.proc)
+            hp.proc, hp.stderr = None, None
+        self.respawned.discard(h)
+        record["rejoin"] = {
+            "round": fault.round,
+            "state": rj["state"],
+            "by": by,
+            "restart_s": now - self.died_at.get(h, now),  # from its death to the restart's announcement
+        }
+        self.rejoined.append(record)
+
+    def _restart_dead(self) -> None:
+        """``restart_hosts``: a host started here that died is started again
+        with ``--rejoin`` once its agents' kill took effect."""
+        if not self.opts.restart_hosts or self.opts.external_hosts or self.rejoining:
+            return
+        for h, f in self.failures.items():
+            if h in self.respawned or self.collector.next <= f["kill_round"]:
+                continue
+            self.respawned.add(h)
+            hp = self.hosts[h]
+            if hp.proc is not None:
+                self.retired.append(hp.proc)
+            cmd = ["agent", "--connect", self.endpoint, "--run", self.run_id, "--host", h, "--rejoin"]
+            hp.proc, hp.stderr = self._spawn(cmd + self._window(), f"{h}-rejoin")
+
     def _published(self) -> int:
         """States the hosts sent: their stats, and for a dead host what the
-        orchestrator saw from it up to its death."""
+        orchestrator saw from it up to its death; a host that rejoined adds
+        its dead incarnations' (stored at the rejoin) to its live one's stats."""
         sent = sum(int(s["sent"]) for s in self.stats.values())
+        sent += sum(n for h, n in self.dead_published.items() if h in self.stats)
         col = self.collector
         if not isinstance(col, StateCollector):
             # Followed from digests: a dead host published at least the rounds
@@ -866,7 +1097,7 @@ class Swarm:
 
     def _reap(self) -> None:
         """Every child gone: SIGTERM, a moment, then SIGKILL to its process group."""
-        children = [hp.proc for hp in self.hosts.values() if hp.proc is not None]
+        children = [hp.proc for hp in self.hosts.values() if hp.proc is not None] + self.retired
         if self.recorder is not None:
             children.append(self.recorder)
         procs.reap(children)

@@ -1,0 +1,161 @@
+"""A dead agent host rejoins a lockstep run (real processes, loopback): host
+h1 is SIGKILLed mid-run, its agents become a crash and a kill, then a new
+process for h1 (``dbmc launch --restart-hosts``, or ``dbmc agent --rejoin``
+started here) rejoins; its agents restart at the round the orchestrator
+announces on ``event/restart``, the run finishes with its summary,
+``dbmc simulate --replay-faults`` of the recording gives the swarm's arrays,
+and every state any incarnation of h1 sent is counted. A rejoin that cannot
+be (a live or unknown host) is refused in one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import psutil
+
+import net
+from dbmc import keys, wire
+from tests.test_swarm import finish
+from tests.test_swarm_host_death import SCENARIO
+
+RUN = "rejoin"
+#: Long enough in rounds that the rejoin (death, detection, a new process's
+#: start-up: seconds) comes well before the last round on a fast machine.
+LONG = SCENARIO.replace("duration = 25.0", "duration = 60.0").replace('"death"', f'"{RUN}"')
+#: ``dbmc agent`` imports every subcommand (seconds on a loaded machine), so
+#: the rejoin that must come in time is started as ``python -m agent``, the
+#: same program; the refusals go through ``dbmc agent``.
+AGENT = [sys.executable, "-m", "agent"]
+DBMC_AGENT = [sys.executable, "-m", "dbmc_cli", "agent"]
+
+
+def launch(tmp_path: Path, procs: list[subprocess.Popen[bytes]], text: str, *flags: str) -> tuple[
+    subprocess.Popen[bytes], str, Path
+]:
+    """``dbmc launch --json`` of the scenario ``text`` on 3 hosts, once round
+    200 is published; the process, its endpoint and the scenario file."""
+    sc = tmp_path / "rejoin.toml"
+    sc.write_text(text)
+    endpoint = f"tcp/127.0.0.1:{net.free_port()}"
+    cmd = [sys.executable, "-m", "dbmc_cli", "launch", str(sc), "--procs", "3", "--no-progress", "--json",
+           "--listen", endpoint, *flags]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    procs.append(proc)
+    reached: list[int] = []
+    with net.open_client(endpoint, 30.0) as session:
+        sub = session.declare_subscriber(
+            keys.states(RUN), lambda s: reached.append(wire.decode(s.payload.to_bytes()).round)
+        )
+        deadline = time.monotonic() + 60
+        while not (reached and max(reached) >= 200):
+            assert proc.poll() is None and time.monotonic() < deadline, "the swarm never reached round 200"
+            time.sleep(0.02)
+        sub.undeclare()
+    return proc, endpoint, sc
+
+
+def kill_h1(proc: subprocess.Popen[bytes]) -> None:
+    victim = next(c for c in psutil.Process(proc.pid).children(recursive=True) if "h1" in c.cmdline())
+    victim.send_signal(signal.SIGKILL)
+
+
+def rejoin(
+    procs: list[subprocess.Popen[bytes]], endpoint: str, host: str, program: list[str] = AGENT
+) -> tuple[int, str]:
+    """``program --rejoin`` for ``host`` to its end: exit code and stderr."""
+    cmd = [*program, "--connect", endpoint, "--run", RUN, "--host", host, "--rejoin", "--config-timeout", "9"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    procs.append(proc)
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, err.decode()
+
+
+def report(proc: subprocess.Popen[bytes]) -> tuple[int, dict[str, Any], str]:
+    code, out, err = finish(proc)
+    assert out, f"dbmc launch exited {code} without a report: {err}"
+    doc = json.loads(out)
+    assert doc["reason"] == "done", doc["error"] or err
+    return code, doc, err
+
+
+def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by: str, info: bool) -> None:
+    """h1 died once and rejoined; the recording replays to the swarm's
+    arrays (and exit code); the counts add up over both incarnations."""
+    (failure,) = doc["host_failures"]
+    assert failure["host"] == "h1" and "SIGKILL" in failure["why"]
+    rj = failure["rejoin"]
+    assert rj["by"] == by and rj["round"] > failure["kill_round"] and rj["restart_s"] > 0
+    faults = doc["summary"]["faults"]
+    assert faults[-1]["fault"].startswith(f"t={rj['round'] * 0.01:g}:restart=")
+    rounds, k = doc["summary"]["rounds"], len(failure["agents"])
+    # The new incarnation sent its agents' states from the restart round on.
+    assert doc["hosts"]["h1"]["sent"] == (rounds - rj["round"] + 1) * k
+    live = sum(h["sent"] for h in doc["hosts"].values())
+    assert doc["published"] == live + failure["published"] == doc["collector"]["states"]
+    assert doc["collector"]["dropped"] == {}
+    npz, mcap, replay = tmp_path / "swarm.npz", tmp_path / "run.mcap", tmp_path / "replay.npz"
+    sim = subprocess.run(
+        [sys.executable, "-m", "dbmc_cli", "simulate", str(sc), "--replay-faults", str(mcap), "--out",
+         str(replay), "--no-progress", "--json"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert sim.returncode == code, sim.stderr  # the same theorem checks pass and fail
+    got, want = np.load(npz), np.load(replay)
+    for name in ("rec_x", "max_e", "min_e"):
+        a, b = got[name], want[name]
+        assert np.array_equal(np.isnan(a), np.isnan(b)), name
+        assert np.nanmax(np.abs(a - b)) <= 1e-12, name
+    assert not np.isnan(got["rec_x"][-1]).any()  # every agent is back
+    if not info:
+        return
+    shown = subprocess.run(
+        [sys.executable, "-m", "dbmc_cli", "info", str(mcap), "--json"], capture_output=True, text=True,
+        timeout=120,
+    )
+    shown = json.loads(shown.stdout)
+    assert [f["fault"] for f in shown["faults"]] == [f["fault"] for f in faults]
+    assert shown["states"]["lost"] == 0 and shown["states"]["missing"] == 0
+    assert shown["states"]["recorded"] == doc["published"]
+
+
+def test_restart_hosts_brings_a_killed_host_back_and_the_run_replays(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    proc, _, sc = launch(tmp_path, swarm_procs, LONG, "--restart-hosts", "--out", str(tmp_path / "swarm.npz"),
+                         "--record", str(tmp_path / "run.mcap"))
+    kill_h1(proc)
+    code, doc, _ = report(proc)
+    check_rejoined(tmp_path, sc, code, doc, "--restart-hosts", info=True)
+
+
+def test_dbmc_agent_rejoin_brings_a_killed_host_back_and_the_run_replays(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    proc, endpoint, sc = launch(tmp_path, swarm_procs, LONG, "--out", str(tmp_path / "swarm.npz"), "--record",
+                                str(tmp_path / "run.mcap"))
+    kill_h1(proc)
+    # At once: it asks again while h1's kill is still to take effect.
+    status, err = rejoin(swarm_procs, endpoint, "h1")
+    assert status == 0, err
+    code, doc, _ = report(proc)
+    check_rejoined(tmp_path, sc, code, doc, "dbmc agent --rejoin", info=False)
+
+
+def test_a_rejoin_of_a_live_or_unknown_host_is_refused_in_one_line(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    proc, endpoint, _ = launch(tmp_path, swarm_procs, LONG, "--no-record")
+    for host, why, program in (("h9", "has no host 'h9'", AGENT), ("h1", "is alive", DBMC_AGENT)):
+        status, err = rejoin(swarm_procs, endpoint, host, program)
+        assert status == 2 and len(err.strip().splitlines()) == 1, err
+        assert why in err and "error:" in err, err
+    _, doc, _ = report(proc)
+    assert doc["host_failures"] == [] and any("refused a rejoin of host h1" in n for n in doc["notes"])
