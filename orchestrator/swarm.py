@@ -29,8 +29,8 @@
    (``router_window``): every session reconnects by itself (``net``), and
    agents' tokens lost with it are not hosts dying.
 5. Collect the hosts' stats, publish ``ctrl/stop`` (``published``: every
-   state a host sent, a host that never sent its stats counted by what the
-   collector saw of it), wait for the recorder.
+   state any incarnation of a host sent, one that never sent its stats
+   counted by what the collector saw of it), wait for the recorder.
 6. Followed from digests, the states of the recorded rounds
    (``Result.rec_x``): from the recording our recorder wrote, read once it
    has exited; without one (``--no-record``, an external recorder) the
@@ -943,15 +943,20 @@ class Swarm:
         announced (``_rejoined``); one that is not up in ``startup_timeout``
         is given up (the holds released, the host still dead)."""
         for h, rj in list(self.rejoining.items()):
-            if all(self.p.topo.ids[i] in self.alive for i in self.hosts[h].agents):
+            hp = self.hosts[h]
+            code = hp.proc.poll() if h in self.respawned and hp.proc is not None else None
+            if all(self.p.topo.ids[i] in self.alive for i in hp.agents):
                 self._rejoined(h, rj, now)
+                continue
+            if code is not None:
+                why = f"its new process {exit_text(code)} first; last lines of its stderr:\n{tail(hp.stderr)}"
             elif now - rj["asked"] > self.opts.startup_timeout:
-                del self.rejoining[h]
-                self._release(rj["held"])
-                self.notes.append(
-                    f"host {h} did not rejoin: its agents' tokens were not all up within "
-                    f"{self.opts.startup_timeout:g} s of its rejoin (--startup-timeout)"
-                )
+                why = f"not within {self.opts.startup_timeout:g} s of its rejoin (--startup-timeout)"
+            else:
+                continue
+            del self.rejoining[h]
+            self._release(rj["held"])
+            self.notes.append(f"host {h} did not rejoin: its agents' tokens were not all up, {why}")
 
     def _rejoined(self, h: str, rj: dict[str, Any], now: float) -> None:
         """Host h is back: its restart joins the schedule, the trajectory and
