@@ -117,8 +117,14 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]]) -> dict[str, Any]:
             "host-read",
             ["declare_subscriber", "declare_liveliness_subscriber", "query", "liveliness_query"],
             ["ingress"],
-            # recorder/alive: a lockstep host waits for the recorder after a router outage
-            [keys.under(run, "state/**"), keys.under(run, "ctrl/**"), keys.recorder_alive(run)],
+            # recorder/alive: a lockstep host waits for the recorder after a router outage;
+            # event/**: a dead host's crash and kill, and its restart when it rejoins
+            [
+                keys.under(run, "state/**"),
+                keys.under(run, "ctrl/**"),
+                keys.events(run),
+                keys.recorder_alive(run),
+            ],
         ),
     ]
     subjects = [{"id": r, "cert_common_names": [r]} for r in ("orchestrator", "recorder")]

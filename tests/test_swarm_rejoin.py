@@ -23,6 +23,7 @@ import psutil
 
 import net
 from dbmc import keys, wire
+from net import security
 from tests.test_swarm import finish
 from tests.test_swarm_host_death import SCENARIO
 
@@ -37,20 +38,21 @@ AGENT = [sys.executable, "-m", "agent"]
 DBMC_AGENT = [sys.executable, "-m", "dbmc_cli", "agent"]
 
 
-def launch(tmp_path: Path, procs: list[subprocess.Popen[bytes]], text: str, *flags: str) -> tuple[
-    subprocess.Popen[bytes], str, Path
-]:
+def launch(
+    tmp_path: Path, procs: list[subprocess.Popen[bytes]], text: str, *flags: str, secure: Path | None = None
+) -> tuple[subprocess.Popen[bytes], str, Path]:
     """``dbmc launch --json`` of the scenario ``text`` on 3 hosts, once round
-    200 is published; the process, its endpoint and the scenario file."""
+    200 is published; the process, its endpoint and the scenario file.
+    ``secure``: a secure run with these certificates, watched as the recorder."""
     sc = tmp_path / "rejoin.toml"
     sc.write_text(text)
-    endpoint = f"tcp/127.0.0.1:{net.free_port()}"
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{net.free_port()}"
     cmd = [sys.executable, "-m", "dbmc_cli", "launch", str(sc), "--procs", "3", "--no-progress", "--json",
-           "--listen", endpoint, *flags]
+           "--listen", endpoint, *flags, *(["--secure", str(secure)] if secure else [])]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     procs.append(proc)
     reached: list[int] = []
-    with net.open_client(endpoint, 30.0) as session:
+    with net.open_client(endpoint, 30.0, secure=security.of(secure, "recorder")) as session:
         sub = session.declare_subscriber(
             keys.states(RUN), lambda s: reached.append(wire.decode(s.payload.to_bytes()).round)
         )
@@ -159,3 +161,21 @@ def test_a_rejoin_of_a_live_or_unknown_host_is_refused_in_one_line(
         assert why in err and "error:" in err, err
     _, doc, _ = report(proc)
     assert doc["host_failures"] == [] and any("refused a rejoin of host h1" in n for n in doc["notes"])
+
+
+def test_a_secure_run_lets_a_killed_host_rejoin(
+    tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
+) -> None:
+    """Under access control the hosts get the crash, kill and restart events,
+    answer the hold, and the restarted host is back to the last round."""
+    certs = tmp_path / "certs"
+    made = subprocess.run([*DBMC_AGENT[:-1], "certs", str(certs), "--hosts", "h0,h1,h2"], capture_output=True,
+                          timeout=60)
+    assert made.returncode == 0, made.stderr
+    proc, _, _ = launch(tmp_path, swarm_procs, LONG, "--restart-hosts", "--no-record", secure=certs)
+    kill_h1(proc)
+    _, doc, _ = report(proc)
+    (failure,) = doc["host_failures"]
+    rj = failure["rejoin"]
+    assert rj["by"] == "--restart-hosts" and doc["hosts"]["h1"]["rounds"] == doc["summary"]["rounds"]
+    assert doc["published"] == sum(h["sent"] for h in doc["hosts"].values()) + failure["published"]
