@@ -832,11 +832,11 @@ class Swarm:
         restart is announced once its tokens are up (``_check_rejoins``)."""
         from dbmc.faults import Fault, FaultSchedule, rejoin_restart
 
-        h = query.parameters.get("host")
+        h = query.parameters.get("host") or ""
         refusal = self._rejoin_refusal(h)
+        held: dict[str, int] = {}
         r = 0
         if refusal is None:
-            assert h is not None
             held, refusal = self._hold_hosts()
             r = max([*held.values(), self.failures[h]["kill_round"]]) + 1
             if refusal is None and r > self.p.rounds:
@@ -850,7 +850,6 @@ class Swarm:
                 self.notes.append(f"refused a rejoin of host {h}: {refusal}")
             query.reply_err(refusal)
             return
-        assert h is not None
         p, hp, dt = self.p, self.hosts[h], self.p.scenario.run.dt
         sources = tuple(p.truth.sources)
         for ev in p.events:
@@ -875,7 +874,7 @@ class Swarm:
             "asked": time.monotonic(),
         }
 
-    def _rejoin_refusal(self, h: str | None) -> str | None:
+    def _rejoin_refusal(self, h: str) -> str | None:
         """Why host h cannot rejoin now (None: it may)."""
         run = self.run_id
         if h not in self.hosts:

@@ -138,7 +138,7 @@ def test_restart_hosts_brings_a_killed_host_back_and_the_run_replays(
     check_rejoined(tmp_path, sc, code, doc, "--restart-hosts", info=True)
 
 
-def test_dbmc_agent_rejoin_brings_a_killed_host_back_and_the_run_replays(
+def test_a_host_started_with_rejoin_brings_a_killed_host_back_and_the_run_replays(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
 ) -> None:
     proc, endpoint, sc = launch(tmp_path, swarm_procs, LONG, "--out", str(tmp_path / "swarm.npz"), "--record",
