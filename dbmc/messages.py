@@ -656,7 +656,11 @@ class Rejoin:
     @staticmethod
     def decode(data: bytes) -> Rejoin:
         d = _fields(_load(data, "rejoin"), "", ("round", "slice"))
-        return Rejoin(_int(d["round"], "round", 0), HostSlice.from_obj(d["slice"]))
+        try:
+            piece = HostSlice.from_obj(d["slice"])
+        except MessageError as exc:  # named by its path in this message
+            raise MessageError(f"slice.{exc.field}" if exc.field else "slice", exc.problem) from None
+        return Rejoin(_int(d["round"], "round", 0), piece)
 
 
 @dataclass(frozen=True)

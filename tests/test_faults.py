@@ -345,3 +345,23 @@ def test_figures_marks_faults_and_tables_recovery_per_protocol(tmp_path: Any) ->
     line = next(ln for ln in md.splitlines() if ln.startswith("| fault-cut | 6 | t=6:heal=2-3 |"))
     assert line.split(" | ")[3:5] == [f"{heal['nominal']:.4g}", f"{heal['ppt']:.4g}"]
     assert "| fault-cut | 4 | t=4:cut=2-3 |" in md and md.count("| fault-cut |") == 2
+
+
+def test_a_rejoin_restart_is_the_overestimate_draw_written_as_values() -> None:
+    """``faults.rejoin_restart`` (a dead host's agents coming back) gives the
+    states a scheduled overestimate restart draws, as a table: a run with the
+    table equals the run with the draw bit for bit. Without a path to a live
+    source it draws uniform instead."""
+    kill = {"t": 2.0, "kill": ["3", "4"]}
+    _, res = run([kill, {"t": 4.0, "restart": ["3", "4"], "state": "overestimate"}])
+    p0, _ = run([kill])
+    nodes = np.array([p0.topo.index["3"], p0.topo.index["4"]], dtype=np.int64)
+    spec, state = faults.rejoin_restart(p0.topo, p0.faults, ("1",), nodes, 40, DT, "overestimate")
+    assert state == "overestimate" and [n for n, _ in spec.state] == ["3", "4"]
+    _, again = run([kill, spec.to_entry()])
+    assert np.array_equal(res.rec_x, again.rec_x, equal_nan=True)
+    cut, _ = run([{"t": 1.0, "kill": ["2"]}])
+    far = np.array([cut.topo.index["4"]], dtype=np.int64)
+    spec, state = faults.rejoin_restart(cut.topo, cut.faults, ("1",), far, 20, DT, "overestimate")
+    ini = cut.scenario.initial
+    assert state == "uniform" and ini.low <= spec.state[0][1] < ini.high

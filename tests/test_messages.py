@@ -100,6 +100,8 @@ STRATEGIES = {
     m.HostSlice: host_slices(),
     m.Digest: digests(),
     m.Claim: st.builds(m.Claim, names),
+    m.Rejoin: st.builds(m.Rejoin, counts, host_slices()),
+    m.Held: st.builds(m.Held, names, counts),
     m.Start: starts,
     m.Stop: stops,
     m.Truth: truths,
@@ -132,12 +134,16 @@ EXAMPLES: dict[type, Any] = {
     ),
     m.Digest: m.Digest("h0", 4, (1.0, 0.5), (-0.5, 0.0), (m.Sample(4, (2.0, 1.0)),)),
     m.Claim: m.Claim("h1"),
+    m.Held: m.Held("h0", 120),
     m.Start: m.Start(1.5),
     m.Stop: m.Stop("done", 12),
     m.Truth: m.Truth(0, 0.0, ("a",), (0.0, 1.0), 1, 0.5),
     m.Event: m.Event(5, 0.05, "sources", {"sources": ("b",)}),
     m.HostStats: m.HostStats("h0", 2, 10, 22, 40, 20, 40, {"malformed": 0}, 0, 0, 50.0, 0.25, 1.0, "done"),
 }
+
+
+EXAMPLES[m.Rejoin] = m.Rejoin(7, EXAMPLES[m.HostSlice])
 
 
 def example(cls: type) -> dict[str, Any]:
