@@ -117,8 +117,14 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]]) -> dict[str, Any]:
             "host-read",
             ["declare_subscriber", "declare_liveliness_subscriber", "query", "liveliness_query"],
             ["ingress"],
-            # recorder/alive: a lockstep host waits for the recorder after a router outage
-            [keys.under(run, "state/**"), keys.under(run, "ctrl/**"), keys.recorder_alive(run)],
+            # recorder/alive: a lockstep host waits for the recorder after a router outage;
+            # event/**: a dead host's crash and kill, and its restart when it rejoins
+            [
+                keys.under(run, "state/**"),
+                keys.under(run, "ctrl/**"),
+                keys.events(run),
+                keys.recorder_alive(run),
+            ],
         ),
     ]
     subjects = [{"id": r, "cert_common_names": [r]} for r in ("orchestrator", "recorder")]
@@ -138,9 +144,14 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]]) -> dict[str, Any]:
         rules.append(
             _rule(f"alive-{h}", ["liveliness_token"], ["ingress"], [keys.alive(run, n) for n in nodes])
         )
+        # A rejoin's barrier: the orchestrator queries each host's hold.
+        rules.append(_rule(f"hold-{h}", ["declare_queryable", "reply"], ["ingress"], [keys.hold(run, h)]))
         subjects.append({"id": f"host-{h}", "cert_common_names": [h]})
         policies.append(
-            {"rules": ["members-read", "host-read", f"put-{h}", f"alive-{h}"], "subjects": [f"host-{h}"]}
+            {
+                "rules": ["members-read", "host-read", f"put-{h}", f"alive-{h}", f"hold-{h}"],
+                "subjects": [f"host-{h}"],
+            }
         )
     return {
         "enabled": True,
