@@ -116,8 +116,11 @@ def _from_round(t: float, dt: float) -> int:
     return int(np.ceil(t / dt - 1e-9))
 
 
-def _monotone(name: str, rise: float, tol: float) -> Check:
-    return Check(name, rise <= tol, max(rise, 0.0), tol, "largest one-round increase")
+def _monotone(name: str, rise: float, tol: float, window: int) -> Check:
+    if window == 1:
+        return Check(name, rise <= tol, max(rise, 0.0), tol, "largest one-round increase")
+    # Delays of up to window - 1 rounds: the bound is the largest of the window (segstats.rises).
+    return Check(name, rise <= tol, max(rise, 0.0), tol, f"largest rise over the {window} rounds before")
 
 
 def theorem_checks(res: Result) -> list[Check]:
@@ -134,8 +137,8 @@ def theorem_checks(res: Result) -> list[Check]:
             out.append(Check(f"V+ non-increasing{tag}", None, detail=why))
             out.append(Check(f"V- non-increasing{tag}", None, detail=why))
         elif not seg.perturbed:
-            out.append(_monotone(f"V+ non-increasing{tag}", fig.rise_plus, tol))
-            out.append(_monotone(f"V- non-increasing{tag}", fig.rise_minus, tol))
+            out.append(_monotone(f"V+ non-increasing{tag}", fig.rise_plus, tol, fig.window))
+            out.append(_monotone(f"V- non-increasing{tag}", fig.rise_minus, tol, fig.window))
     first, fig0 = res.segments[0], res.figures[0]
     over = bool(res.min_e0 >= -tol)
     if not first.perturbed:

@@ -3,7 +3,9 @@ folded in chunk by chunk of rounds, in memory that does not grow with the
 segment's length (``dbmc.simulate.Trajectory`` feeds it).
 
 Per segment: the first round's error extremes, the last round's max |e|,
-the largest one-round rise of V+ and V−, the smallest min_i e_i, the
+the largest rise of V+ and V− over the largest of the ``lag + 1`` rounds
+before (``lag``: the links' largest delay in rounds; 0 without delays, a
+plain one-round rise; the window starts inside the segment, see ``rises``), the smallest min_i e_i, the
 unreachable nodes' smallest state at both ends, and two kinds of watch
 registered before the rounds they need are folded in:
 
@@ -56,6 +58,7 @@ class SegmentFigures:
     far_end: float
     last_above: dict[float, int] = field(default_factory=dict)  # band -> last round above it (start-1: none)
     max_from: dict[int, float] = field(default_factory=dict)  # k0 -> largest max |e| over k0..end
+    window: int = 1  # the rises are over the largest of this many rounds before (``rises``)
 
     def settle(self, band: float, dt: float) -> float | None:
         """The first time after which max |e| stays within ``band`` to the
@@ -71,9 +74,11 @@ class SegmentFigures:
 class SegmentTracker:
     """Folds one segment's rounds in, in order, chunk by chunk."""
 
-    def __init__(self, start: int, ring: int = TAIL_RING) -> None:
+    def __init__(self, start: int, ring: int = TAIL_RING, lag: int = 0) -> None:
         assert ring >= 1, "the tail ring holds at least one round"
+        assert lag >= 0, "a delay is at least 0 rounds"
         self.start = start
+        self.lag = lag
         self.next = start  # the first round not folded in yet
         self.began = False
         self.band = 0.0
@@ -82,7 +87,8 @@ class SegmentTracker:
         self.far_start = self.far_end = np.nan
         self.rise_plus: float | None = None
         self.rise_minus: float | None = None
-        self.prev_plus = self.prev_minus = 0.0
+        # The segment's last lag + 1 rounds of V+ and V- (``rises``).
+        self.prev_plus = self.prev_minus = np.zeros(0)
         self.min_e_min = np.inf
         self.last_above: dict[float, int] = {}
         self.max_from: dict[int, float] = {}
@@ -127,14 +133,11 @@ class SegmentTracker:
             self.far_start = float(far[0])
             if begin is not None:
                 begin(self)
-            d_plus, d_minus = np.diff(v_plus), np.diff(v_minus)
-        else:
-            d_plus = np.diff(v_plus, prepend=self.prev_plus)
-            d_minus = np.diff(v_minus, prepend=self.prev_minus)
+        d_plus, self.prev_plus = rises(self.prev_plus, v_plus, self.lag + 1)
+        d_minus, self.prev_minus = rises(self.prev_minus, v_minus, self.lag + 1)
         if len(d_plus):
             self.rise_plus = _top(self.rise_plus, np.max(d_plus))
             self.rise_minus = _top(self.rise_minus, np.max(d_minus))
-        self.prev_plus, self.prev_minus = v_plus[-1], v_minus[-1]
         self.min_e_min = np.minimum(self.min_e_min, np.min(min_e))
         for band in self.last_above:
             above = np.flatnonzero(max_abs > band)
@@ -181,7 +184,37 @@ class SegmentTracker:
             self.far_end,
             dict(self.last_above),
             {k0: float(v) for k0, v in self.max_from.items() if k0 <= end},
+            self.lag + 1,
         )
+
+
+def rises(before: np.ndarray, v: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """How far each round of ``v`` rises above the largest of the ``w`` rounds
+    before it, for the rounds with ``w`` rounds of the segment before them
+    (``before``: the segment's last ``w`` rounds so far), and the last ``w``
+    rounds after ``v``.
+
+    Why a window: with delays up to d = w - 1 rounds, a node's next state is
+    a convex combination of its own and its neighbours' states of up to d
+    rounds ago, so V+(k+1) <= max(V+(k-d) .. V+(k)) (and V- alike); V+ itself
+    may rise for a few rounds. The window stays inside the segment: states
+    sent before a fault or an event were measured against another truth."""
+    c = np.concatenate([before, v])
+    if len(c) <= w:
+        return np.zeros(0), c
+    return c[w:] - _sliding_max(c[:-1], w), c[-w:]
+
+
+def _sliding_max(c: np.ndarray, w: int) -> np.ndarray:
+    """max(c[i : i + w]) for every i, by doubling spans (log w passes)."""
+    out, span = c, 1
+    while 2 * span <= w:
+        out = np.maximum(out[:-span], out[span:])
+        span *= 2
+    if span < w:
+        rest = w - span
+        out = np.maximum(out[:-rest], out[rest:])
+    return out
 
 
 def _top(a: float | None, b: float) -> float:

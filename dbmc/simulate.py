@@ -205,6 +205,8 @@ class Simulation:
         self._x_user = np.empty(topo.n)
         self.kernel = Kernel(inner.indptr)
         ideal = links is None or links.ideal
+        #: The links' largest delay in rounds (the V± checks' window).
+        self.lag = 0 if links is None else links.d_max
         if ideal:
             self._history = self._x.reshape(1, -1)  # a view: round k is x itself
             self.delay_line = DelayLine(_ideal_links(inner), inner.src)
@@ -346,8 +348,10 @@ class Trajectory:
         faults: FaultSchedule | None = None,
         band: float | None = None,
         x0: np.ndarray | None = None,
+        lag: int = 0,
     ) -> None:
         self.topo, self.gain, self.dt, self.rounds = topo, gain, dt, rounds
+        self._lag = lag  # the links' largest delay in rounds: the window of the V± checks
         self._fstate = FaultState(faults, topo) if faults else None
         self._fault_rounds = _fault_rounds(faults)
         self._faulted = False
@@ -376,7 +380,7 @@ class Trajectory:
         self.truth = self.truth_for(self.sources)
         self.segments: list[Segment] = []
         self._figures: list[segstats.SegmentFigures] = []
-        self._tracker = segstats.SegmentTracker(0, self._ring)
+        self._tracker = segstats.SegmentTracker(0, self._ring, lag)
         self._seg_start = 0
         self._bounds = bounds
         self._band = band
@@ -460,7 +464,7 @@ class Trajectory:
                 )
                 self._seg_start = k
                 self._meta = {}
-                self._tracker = segstats.SegmentTracker(k, self._ring)
+                self._tracker = segstats.SegmentTracker(k, self._ring, self._lag)
             self.sources, self.perturbed = new_sources, new_pert
             self._faulted |= fault_now
             if self._faulted:
@@ -639,6 +643,7 @@ def run(
         sim.weight_bounds,
         sim.faults,
         band,
+        lag=sim.lag,
     )
     every = max(1, min(500, rounds // 200))
     for k in range(rounds + 1):

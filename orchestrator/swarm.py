@@ -193,6 +193,7 @@ class Swarm:
             p.faults,
             opts.band,
             p.x0,
+            lag=p.links.d_max,
         )
         # The rule of orchestrator.collector: digests only when the run can see no fault.
         self.by_digest = not p.faults and opts.on_host_failure == "stop"

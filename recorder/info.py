@@ -150,6 +150,7 @@ def _trajectory(p: scenario.Prepared, last: int) -> Trajectory:
         sc.run.record_budget_mb * 1e6,
         bounds,
         p.faults,
+        lag=p.links.d_max,
     )
 
 

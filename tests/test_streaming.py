@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dbmc import checks, scenario, summary
+from dbmc import checks, scenario, segstats, summary
 from dbmc.gains import PPT, PT, Nominal
 from dbmc.segstats import SegmentTracker
 from dbmc.simulate import Result, Trajectory, reference
@@ -99,9 +99,14 @@ def full_summary(p: scenario.Prepared, res: Result, band: float | None) -> dict[
         )
     out: list[dict[str, Any]] = []
 
+    lag = p.links.d_max
+
     def rise(name: str, v: np.ndarray) -> dict[str, Any]:
-        r = float(np.max(np.diff(v))) if len(v) > 1 else 0.0
-        return checks.Check(name, r <= tol, max(r, 0.0), tol, "largest one-round increase").to_dict()
+        # V(k+1) against the largest of V(k-lag) .. V(k), the window inside the segment.
+        ups = [v[k + 1] - np.max(v[k - lag : k + 1]) for k in range(lag, len(v) - 1)]
+        r = float(max(ups)) if ups else 0.0
+        detail = f"largest rise over the {lag + 1} rounds before" if lag else "largest one-round increase"
+        return checks.Check(name, r <= tol, max(r, 0.0), tol, detail).to_dict()
 
     for i, seg in enumerate(res.segments):
         tag = f" (segment {i})" if len(res.segments) > 1 else ""
@@ -267,7 +272,8 @@ def test_a_segment_cut_by_an_announced_fault_and_a_partial_run() -> None:
     p = prepared(SCENARIOS["nominal-faults"])
     res = reference(p)
     sc = p.scenario
-    late = Trajectory(p.topo, p.gain, sc.run.dt, p.truth.sources, p.rounds, p.events, 256e6, None, None)
+    late = Trajectory(p.topo, p.gain, sc.run.dt, p.truth.sources, p.rounds, p.events, 256e6, None, None,
+                      lag=p.links.d_max)
     first_fault = p.faults.faults[0].round
     for k in range(p.rounds + 1):
         if k == first_fault - 5:
@@ -275,7 +281,8 @@ def test_a_segment_cut_by_an_announced_fault_and_a_partial_run() -> None:
         late.add(k, res.rec_x[k])
     assert same(summary.summary(p, late.result()), summary.summary(p, res))
     stop = 1234  # inside the segment from round 1,200 (planned to 1,399)
-    part = Trajectory(p.topo, p.gain, sc.run.dt, p.truth.sources, p.rounds, p.events, 256e6, None, p.faults)
+    part = Trajectory(p.topo, p.gain, sc.run.dt, p.truth.sources, p.rounds, p.events, 256e6, None, p.faults,
+                      lag=p.links.d_max)
     for k in range(stop + 1):
         part.add(k, res.rec_x[k])
     data = SCENARIOS["nominal-faults"]
@@ -345,3 +352,50 @@ def test_lag_quantile_is_close_and_its_memory_fixed() -> None:
     assert st["rerun_lag_p99_s"] == lags.quantile(0.99)
     assert lags.counts.nbytes == size
     assert LagStats().stats() == {"rerun_lag_max_s": None, "rerun_lag_p99_s": None}
+
+
+def test_v_rises_are_measured_against_the_delay_window() -> None:
+    """With delays of up to d rounds V+ may rise above the round before it,
+    never above the largest of the d + 1 rounds before (docs/theory.md §4):
+    the folded rises equal a brute-force window maximum, chunk boundaries
+    included, and a window of 1 is the plain one-round rise."""
+    rng = np.random.default_rng(5)
+    v = rng.random(700)
+    for lag in (0, 1, 3, 6):
+        w = lag + 1
+        want = max(v[k + 1] - np.max(v[k - lag : k + 1]) for k in range(lag, len(v) - 1))
+        got, before = -np.inf, np.zeros(0)
+        for part in np.array_split(v, [1, 5, 6, 200, 333]):
+            d, before = segstats.rises(before, part, w)
+            if len(d):
+                got = max(got, float(np.max(d)))
+        assert got == pytest.approx(want, abs=0.0)
+        assert np.array_equal(before, v[-w:])
+    d, _ = segstats.rises(np.zeros(0), v, 1)
+    assert np.array_equal(d, np.diff(v))
+
+
+def test_a_delayed_run_whose_v_rises_a_round_passes_the_windowed_check() -> None:
+    """A restart over delayed links: its neighbours still use states sent
+    before it came back, so V- of the new segment rises from one round to
+    the next; against the delay window it never does, and the check passes."""
+    p = prepared(
+        {
+            "graph": {"kind": "line", "n": 8},
+            "protocol": {"kind": "nominal", "eta": 2.0},
+            "links": {"delay": 2},
+            "run": {"duration": 6.0, "dt": 0.05},
+            "timeline": [
+                {"t": 1.0, "kill": ["4"]},
+                {"t": 3.0, "restart": ["4"], "state": 0.0},
+            ],
+        }
+    )
+    res = reference(p)
+    assert len(res.rec_rounds) == p.rounds + 1, "every round recorded"
+    _, min_e, _ = per_round(p, res)
+    seg = res.segments[-1]
+    v_minus = np.maximum(0.0, -min_e[seg.start : seg.end + 1])
+    assert np.max(np.diff(v_minus)) > 100 * checks.RTOL, "V- rises over a round after the restart"
+    by_name = {c.name: c for c in checks.theorem_checks(res)}
+    assert by_name[f"V- non-increasing (segment {len(res.segments) - 1})"].passed
