@@ -2,8 +2,10 @@
 
 The orchestrator follows the run from these, not from every state (the
 recorder is the only process that takes every state). Per round a host
-reports, for its agents only, the largest and smallest error x - x* against
-the truth in force (x* of its own agents, from its slice), and at the rounds
+reports, for its agents only (``dbmc.digest.aggregate``), the largest and
+smallest error x - x* against the truth in force (x* of its own agents, from
+its slice: under faults the rows of ``dbmc.digest.truth_rows``, which also
+say which agents are counted and which are unreachable), and at the rounds
 ``dbmc.simulate.Trajectory`` records (every ``sample_every``-th and the last;
 none with 0, when the orchestrator reads them from the recording) its
 agents' states. Max and min combine exactly, so the orchestrator's
@@ -11,53 +13,88 @@ global extremes are those of one process holding every state.
 
 Rounds a realtime host skipped hold the state it last published, as the
 recorder and ``dbmc info`` fill them (``dbmc.rounds.RoundAssembler``).
+
+The host keeps its agents' states of the last ``HISTORY`` rounds, so that
+(a) a digest lost on the way (a router outage) can be asked for again
+(``since``), and (b) when a host's death changes the truth, the rounds from
+the change on are digested again under it (``retruth``). Lockstep bounds
+how far a host runs past a dead agent's last state: by its distance in the
+graph times (delay + 1) rounds, far below HISTORY on any graph that fits.
 """
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
-from dbmc.messages import Digest, Sample
+from dbmc.digest import Truths, digest
+from dbmc.errors import DbmcError
+from dbmc.messages import Digest, TruthSlice
 from dbmc.runconfig import HostConfig
+
+#: Rounds of states kept (see the module docstring).
+HISTORY = 2048
 
 
 class Digester:
-    """Rounds added in order 0, 1, ..., ``cfg.rounds``; ``take()`` empties the burst."""
+    """Rounds added in order 0, 1, ..., ``cfg.rounds``; ``take()`` empties the
+    burst. ``since`` may be called from another thread (a Zenoh query)."""
 
     def __init__(self, cfg: HostConfig, host_id: str) -> None:
         self.cfg, self.host_id = cfg, host_id
+        self.truths = Truths.of(cfg.truths, len(cfg.ids))
+        self.version = 0
         self.next = 0  # the next round to add
         self._first = 0  # the first round of the burst
-        self._max: list[float] = []
-        self._min: list[float] = []
-        self._samples: list[Sample] = []
-        self._e = np.empty(len(cfg.ids))
+        self._ring = np.full((HISTORY, len(cfg.ids)), np.nan)
+        self._lock = threading.Lock()
 
     @property
     def pending(self) -> int:
         """Rounds in the burst not yet taken."""
-        return len(self._max)
-
-    def x_star(self, k: int) -> np.ndarray:
-        """x* of the agents under the truth in force at round k."""
-        cfg = self.cfg
-        return cfg.x_star[int(np.searchsorted(cfg.truth_rounds, k, side="right")) - 1]
+        return self.next - self._first
 
     def add(self, k: int, x: np.ndarray) -> None:
         """Round k's states of the agents (slice order)."""
         assert k == self.next, f"round {k} added out of order (expected {self.next})"
-        cfg = self.cfg
-        np.subtract(x, self.x_star(k), out=self._e)
-        self._max.append(float(self._e.max()))
-        self._min.append(float(self._e.min()))
-        if cfg.sample_every and (k % cfg.sample_every == 0 or k == cfg.rounds):
-            self._samples.append(Sample(k, tuple(x.tolist())))
-        self.next = k + 1
+        with self._lock:
+            self._ring[k % HISTORY] = x
+            self.next = k + 1
 
     def take(self) -> Digest | None:
         """The burst so far as one message (None if empty)."""
-        if not self._max:
-            return None
-        d = Digest(self.host_id, self._first, tuple(self._max), tuple(self._min), tuple(self._samples))
-        self._first, self._max, self._min, self._samples = self.next, [], [], []
-        return d
+        with self._lock:
+            if self.next == self._first:
+                return None
+            d = self._digest(self._first, self.next)
+            self._first = self.next
+            return d
+
+    def since(self, k: int, to: int | None = None) -> Digest | None:
+        """Rounds k .. to − 1 (default: every round added) digested again
+        under the current truth, or None if they are not all still kept."""
+        with self._lock:
+            end = self.next if to is None else min(to, self.next)
+            if k >= end or k < self.next - HISTORY:
+                return None
+            return self._digest(k, end)
+
+    def retruth(self, version: int, k: int, truths: tuple[TruthSlice, ...]) -> None:
+        """The truth changed from round k on (a host's death): take it as
+        ``version``; the next burst starts at k if this host is past it (the
+        rounds from k are digested again). Call ``take()`` first."""
+        with self._lock:
+            if k < self.next - HISTORY:
+                raise DbmcError(
+                    f"host {self.host_id}: a host's death changed the truth from round {k}, but this "
+                    f"host keeps rounds from {self.next - HISTORY} only (agent.digest.HISTORY)"
+                )
+            self.truths = Truths.of(truths, len(self.cfg.ids))
+            self.version = version
+            self._first = min(self._first, k)
+
+    def _digest(self, a: int, b: int) -> Digest:
+        cfg = self.cfg
+        xs = [self._ring[k % HISTORY] for k in range(a, b)]
+        return digest(self.host_id, a, xs, self.truths, self.version, cfg.sample_every, cfg.rounds)

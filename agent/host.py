@@ -62,10 +62,10 @@ import zenoh
 
 import net
 from agent.agents import AgentSet
-from agent.digest import Digester
+from agent.digest import HISTORY, Digester
 from dbmc import faults, keys
 from dbmc.errors import DbmcError
-from dbmc.messages import Claim, Event, HostSlice, HostStats, MessageError, Start, Stop
+from dbmc.messages import Claim, DigestTruth, Event, HostSlice, HostStats, MessageError, Start, Stop
 from dbmc.runconfig import HostConfig
 from net import security
 
@@ -75,6 +75,8 @@ START, STOP, SIGNAL, GONE, STRANGER, EVENT = -1, -2, -3, -4, -5, -6
 FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT = -7, -8, -9
 #: The orchestrator's token back, the recorder's up or gone.
 BACK, RECORDER_UP, RECORDER_DOWN = -10, -11, -12
+#: The digests' truth after a host's death (``ctrl/truth/<H>``), the orchestrator's or a stranger's.
+DIGEST_TRUTH, FOREIGN_TRUTH = -13, -14
 
 #: The orchestrator's token gone this long while the router is there: the
 #: orchestrator is gone (its token and the router's may come back apart).
@@ -206,9 +208,36 @@ class Host:
         self.stats_pub = s.declare_publisher(keys.host(run, self.host_id, "stats"), **net.RELIABLE)
         self.digest_pub = s.declare_publisher(keys.host(run, self.host_id, "digest"), **net.RELIABLE)
         held += [self.stats_pub, self.digest_pub]
+        if self.cfg.digests:
+            held += self._declare_digests()
         # Tokens last: once the orchestrator sees them, everything above is in place.
         held.extend(s.liveliness().declare_token(keys.alive(run, nid)) for nid in self.cfg.ids)
         return held
+
+    def _declare_digests(self) -> list[Any]:
+        """The digests' side channels: the orchestrator's new truth after a
+        host's death, and the queryable that answers lost digests again."""
+        s, run, h = self.session, self.run, self.host_id
+        return [
+            s.declare_subscriber(keys.digest_truth(run, h), self._on_ctrl(DIGEST_TRUTH, FOREIGN_TRUTH)),
+            s.declare_queryable(keys.host(run, h, "digests"), self._on_digests_query),
+        ]
+
+    def _on_digests_query(self, query: zenoh.Query) -> None:
+        """``host/<H>/digests?from=K[;to=L]``: rounds K .. L − 1 digested again
+        (``Digester.since``; thread-safe), or an error naming what is kept."""
+        try:
+            first = int(query.parameters.get("from") or "")
+            to = query.parameters.get("to")
+            d = self.digester.since(first, None if to is None else int(to))
+        except ValueError:
+            query.reply_err("give from=K (and to=L), rounds as integers")
+            return
+        if d is None:
+            query.reply_err(f"host {self.host_id} keeps no digest of round {first} (digested up to "
+                            f"{self.digester.next - 1}, the last {HISTORY} rounds)")
+        else:
+            query.reply(query.key_expr, d.encode())
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         col = self.col_of.get(str(sample.key_expr), STRANGER)
@@ -292,13 +321,18 @@ class Host:
         self.router_back = None
 
     def _handle(self, code: int, data: bytes) -> None:
-        if code in (FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT):
+        if code in (FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT, FOREIGN_TRUTH):
             try:
-                {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: Event}[code].decode(data)
+                if code == FOREIGN_TRUTH:
+                    DigestTruth.decode(data, len(self.cfg.ids))
+                else:
+                    {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: Event}[code].decode(data)
             except MessageError:
                 self.malformed_ctrl += 1
                 return
             self.foreign_ctrl += 1
+        elif code == DIGEST_TRUTH:
+            self._retruth(data)
         elif code == START:
             try:
                 self.start = Start.decode(data)
@@ -365,6 +399,27 @@ class Host:
             if msg is not None:
                 self.digest_pub.put(msg.encode())
             self._digest_at = now
+
+    def _retruth(self, data: bytes) -> None:
+        """A host's death changed the digests' truth from a round on: the
+        burst so far goes out as it was, then every round from that one on
+        again under the new truth (``Digester.retruth``)."""
+        try:
+            dt = DigestTruth.decode(data, len(self.cfg.ids))
+        except MessageError:
+            self.malformed_ctrl += 1
+            return
+        if dt.host != self.host_id or dt.version <= self.digester.version:
+            return
+        dg = self.digester
+        before = dg.take()
+        if before is not None:
+            self.digest_pub.put(before.encode())
+        dg.retruth(dt.version, dt.round, dt.truths)
+        again = dg.take()
+        if again is not None:
+            self.digest_pub.put(again.encode())
+        self._digest_at = time.monotonic()
 
     def run_lockstep(self) -> None:
         agents, rounds = self.agents, self.cfg.rounds

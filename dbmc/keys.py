@@ -12,9 +12,13 @@
     dbmc/<run>/alive/<node>        liveliness token of each agent
     dbmc/<run>/host/<host>/stats   an agent host's stats
     dbmc/<run>/host/<host>/digest  a host's per-round digests (what the orchestrator follows)
+    dbmc/<run>/host/<host>/digests a host's queryable: its recent digests again, ?from=K&to=L
+    dbmc/<run>/ctrl/truth/<host>   orchestrator to a host: its digests' truth after a host's death
     dbmc/<run>/truth               ground truth of a source set (with the round it applies from)
     dbmc/<run>/recorder/alive      liveliness token of the run's recorder
     dbmc/<run>/recorder/<what>     what the recorder adds to a recording (topology, errors, rejected, gap)
+    dbmc/<run>/recorder/heard      recorder's queryable: per agent its last round, count and
+                                   recent states, ?agents=I,J,..&from=K
 
 The payloads are ``dbmc.wire`` (states) and ``dbmc.messages`` (the rest).
 
@@ -123,3 +127,18 @@ def recorder_alive(run: str) -> str:
 def recorder(run: str, what: str) -> str:
     """``what`` is one of topology, errors, rejected, gap."""
     return f"{ROOT}/{run}/recorder/{what}"
+
+
+def digests_selector(run: str, host_id: str, first: int, to: int | None = None) -> str:
+    """A host's digests of rounds ``first`` .. ``to`` − 1 (default: all it has) again."""
+    return f"{ROOT}/{run}/host/{host_id}/digests?from={first}" + ("" if to is None else f";to={to}")
+
+
+def digest_truth(run: str, host_id: str) -> str:
+    """Where the orchestrator sends a host its digests' new truth (``dbmc.messages.DigestTruth``)."""
+    return f"{ROOT}/{run}/ctrl/truth/{host_id}"
+
+
+def heard_selector(run: str, agents: list[int], first: int) -> str:
+    """The recorder's ``recorder/heard`` for node indices ``agents``, states from round ``first``."""
+    return f"{ROOT}/{run}/recorder/heard?agents={','.join(map(str, agents))};from={first}"

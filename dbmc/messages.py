@@ -585,20 +585,32 @@ class HostSlice:
 
 @dataclass(frozen=True)
 class TruthSlice:
-    """x* of one host's agents (slice order) for the source set in force from ``round`` on."""
+    """x* of one host's agents (slice order) for the truth in force from
+    ``round`` on; under faults (``dbmc.digest.truth_rows``) also the agents
+    (positions in the slice) the error metrics do not count (``skip``: dead,
+    crashed, frozen, unreachable; their x* is a placeholder 0) and those
+    without a path to a live source (``far``: ``far_min``)."""
 
     round: int
     x_star: tuple[float, ...]
+    skip: tuple[int, ...] = ()
+    far: tuple[int, ...] = ()
 
     def to_obj(self) -> dict[str, Any]:
-        return {"round": self.round, "x_star": list(self.x_star)}
+        extra = {k: list(v) for k, v in (("skip", self.skip), ("far", self.far)) if v}
+        return {"round": self.round, "x_star": list(self.x_star), **extra}
 
     @staticmethod
     def from_obj(v: Any, path: str) -> TruthSlice:
-        d = _fields(v, path, ("round", "x_star"))
-        return TruthSlice(
-            _int(d["round"], _join(path, "round"), 0), _list(d["x_star"], _join(path, "x_star"), _float)
-        )
+        d = _fields(v, path, ("round", "x_star"), ("skip", "far"))
+        x_star = _list(d["x_star"], _join(path, "x_star"), _float)
+
+        def positions(name: str) -> tuple[int, ...]:
+            where = _join(path, name)
+            return _list(d.get(name, []), where, lambda x, w: _int(x, w, 0, max(0, len(x_star) - 1)))
+
+        first = _int(d["round"], _join(path, "round"), 0)
+        return TruthSlice(first, x_star, positions("skip"), positions("far"))
 
 
 def _truth_slices(v: Any, path: str, n_agents: int) -> tuple[TruthSlice, ...]:
@@ -855,12 +867,14 @@ class Sample:
     x: tuple[float, ...]
 
     def to_obj(self) -> dict[str, Any]:
-        return {"round": self.round, "x": list(self.x)}
+        # A killed agent's state is NaN; JSON has no NaN: null stands for it.
+        return {"round": self.round, "x": [None if v != v else v for v in self.x]}
 
     @staticmethod
     def from_obj(v: Any, path: str) -> Sample:
         d = _fields(v, path, ("round", "x"))
-        return Sample(_int(d["round"], _join(path, "round"), 0), _list(d["x"], _join(path, "x"), _float))
+        x = _list(d["x"], _join(path, "x"), lambda v, w: math.nan if v is None else _float(v, w))
+        return Sample(_int(d["round"], _join(path, "round"), 0), x)
 
 
 @dataclass(frozen=True)
@@ -876,14 +890,27 @@ class Digest:
     max_e: tuple[float, ...]
     min_e: tuple[float, ...]
     samples: tuple[Sample, ...]
+    #: The host's truth version (``DigestTruth``): 0 as sliced, one more per
+    #: update a host's death brought.
+    version: int = 0
+    #: Rounds (absolute) in which the host counted no agent (their max_e and min_e are 0, not used).
+    empty: tuple[int, ...] = ()
+    #: (round, smallest state of the host's unreachable agents) where it has any (``far_min``).
+    far: tuple[tuple[int, float], ...] = ()
 
     def to_obj(self) -> dict[str, Any]:
+        extra: dict[str, Any] = {"version": self.version} if self.version else {}
+        if self.empty:
+            extra["empty"] = list(self.empty)
+        if self.far:
+            extra["far"] = [list(f) for f in self.far]
         return {
             "host": self.host,
             "round": self.round,
             "max_e": list(self.max_e),
             "min_e": list(self.min_e),
             "samples": [x.to_obj() for x in self.samples],
+            **extra,
         }
 
     def encode(self) -> bytes:
@@ -891,7 +918,8 @@ class Digest:
 
     @staticmethod
     def decode(data: bytes) -> Digest:
-        d = _fields(_load(data, "digest"), "", ("host", "round", "max_e", "min_e", "samples"))
+        required = ("host", "round", "max_e", "min_e", "samples")
+        d = _fields(_load(data, "digest"), "", required, ("version", "empty", "far"))
         first = _int(d["round"], "round", 0)
         max_e = _list(d["max_e"], "max_e", _float, MAX_DIGEST_ROUNDS)
         min_e = _list(d["min_e"], "min_e", _float, MAX_DIGEST_ROUNDS)
@@ -904,4 +932,96 @@ class Digest:
             if not first <= x.round < first + len(max_e):
                 where = _join(_join("samples", i), "round")
                 raise MessageError(where, f"{x.round} is not a round of this digest")
-        return Digest(_str(d["host"], "host"), first, max_e, min_e, samples)
+        last = first + len(max_e) - 1
+        empty = _list(d.get("empty", []), "empty", lambda v, w: _int(v, w, first, last), MAX_DIGEST_ROUNDS)
+
+        def far(v: Any, w: str) -> tuple[int, float]:
+            if not isinstance(v, list) or len(v) != 2:
+                raise MessageError(w, f"{v!r:.40} is not a [round, x] pair")
+            return _int(v[0], _join(w, 0), first, last), _float(v[1], _join(w, 1))
+
+        return Digest(
+            _str(d["host"], "host"),
+            first,
+            max_e,
+            min_e,
+            samples,
+            _int(d.get("version", 0), "version", 0),
+            empty,
+            _list(d.get("far", []), "far", far, MAX_DIGEST_ROUNDS),
+        )
+
+
+@dataclass(frozen=True)
+class DigestTruth:
+    """The orchestrator to one host (``host/<H>/truth``), when a host's death
+    changed the truth in force: the host's digest truths (``TruthSlice``, the
+    whole run) under version ``version``, different from round ``round`` on.
+    The host digests again, under it, every round from ``round`` it has
+    already digested (``agent.digest``)."""
+
+    host: str
+    version: int
+    round: int
+    truths: tuple[TruthSlice, ...]
+
+    def encode(self) -> bytes:
+        return _dumps(
+            {
+                "host": self.host,
+                "version": self.version,
+                "round": self.round,
+                "truths": [t.to_obj() for t in self.truths],
+            }
+        )
+
+    @staticmethod
+    def decode(data: bytes, n_agents: int) -> DigestTruth:
+        d = _fields(_load(data, "digest truth"), "", ("host", "version", "round", "truths"))
+        return DigestTruth(
+            _str(d["host"], "host"),
+            _int(d["version"], "version", 1),
+            _int(d["round"], "round", 0),
+            _truth_slices(d["truths"], "truths", n_agents),
+        )
+
+
+@dataclass(frozen=True)
+class Heard:
+    """What the recorder holds of one agent (``recorder/heard``): the last
+    round it took in (-1: none), how many states, and its states of the
+    rounds asked for that its ring still holds (``rounds`` ascending)."""
+
+    index: int
+    last: int
+    count: int
+    rounds: tuple[int, ...]
+    x: tuple[float, ...]
+
+    def to_obj(self) -> dict[str, Any]:
+        return {"index": self.index, "last": self.last, "count": self.count, "rounds": list(self.rounds),
+                "x": list(self.x)}
+
+    @staticmethod
+    def from_obj(v: Any, path: str) -> Heard:
+        d = _fields(v, path, ("index", "last", "count", "rounds", "x"))
+        rounds = _list(d["rounds"], _join(path, "rounds"), lambda r, w: _int(r, w, 0))
+        # A killed agent's state is NaN on the wire; JSON has no NaN: null stands for it.
+        x = _list(d["x"], _join(path, "x"), lambda v, w: math.nan if v is None else _float(v, w))
+        if len(x) != len(rounds):
+            raise MessageError(_join(path, "x"), f"{len(x)} states for {len(rounds)} rounds")
+        return Heard(_int(d["index"], _join(path, "index"), 0), _int(d["last"], _join(path, "last"), -1),
+                     _int(d["count"], _join(path, "count"), 0), rounds, x)
+
+
+def encode_heard(items: list[Heard]) -> bytes:
+    """The recorder's answer on ``recorder/heard`` (NaN states as null)."""
+    objs = [h.to_obj() for h in items]
+    for o in objs:
+        o["x"] = [None if v != v else v for v in o["x"]]
+    return _dumps({"agents": objs})
+
+
+def decode_heard(data: bytes) -> tuple[Heard, ...]:
+    d = _fields(_load(data, "recorder/heard answer"), "", ("agents",))
+    return _list(d["agents"], "agents", Heard.from_obj)

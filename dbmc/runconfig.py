@@ -152,13 +152,16 @@ def host_slice(
     sample_every: int,
     restarts: dict[int, dict[int, float]] | None = None,
     digests: bool = True,
+    rows: Sequence[TruthSlice] | None = None,
 ) -> HostSlice:
     """Config of one agent host; ``agents`` are node indices it hosts;
     ``truths`` the run's truth messages (each sliced to these agents);
     ``sample_every`` the stride of the states the digests carry (see
     ``orchestrator.collector``); ``restarts``: ``restart_states(p)``,
     computed here when not given; ``digests``: whether the host sends
-    digests at all (not when the orchestrator follows the states)."""
+    digests at all (not when the orchestrator follows the states); ``rows``:
+    the digests' truths for these agents under faults (``dbmc.digest.slices``),
+    instead of ``truths`` sliced."""
     topo, lk, sc = p.topo, p.links, p.scenario
     keys = topo.link_keys
     # An event tells a host only which of *its* agents are sources from then on.
@@ -205,7 +208,9 @@ def host_slice(
         perturbation=sc.perturbation.params(),
         events=flag_events,
         agents=tuple(out_agents),
-        truths=tuple(TruthSlice(t.round, tuple(t.x_star[i] for i in agents)) for t in truths),
+        truths=tuple(rows)
+        if rows is not None
+        else tuple(TruthSlice(t.round, tuple(t.x_star[i] for i in agents)) for t in truths),
         sample_every=sample_every,
         # Always sent: a host's death during the run becomes faults for the others.
         faults=host_faults(p, agents, restart_states(p) if restarts is None else restarts),
@@ -238,8 +243,7 @@ class HostConfig:
     absolute: bool
     perturbation: PerturbationSpec
     events: tuple[FlagChange, ...]
-    truth_rounds: np.ndarray  # (T,) the round each source set's truth applies from, ascending
-    x_star: np.ndarray  # (T, K) x* of the agents under each of those truths
+    truths: tuple[TruthSlice, ...]  # the digests' truth in force, from round 0 (``dbmc.digest``)
     sample_every: int
     #: Scheduled faults (None: none): the host's schedule, its incoming slots
     #: (also for faults announced during the run), and the restart states the
@@ -295,8 +299,7 @@ class HostConfig:
             absolute=d.absolute,
             perturbation=PerturbationSpec(**d.perturbation),  # type: ignore[arg-type]
             events=d.events,
-            truth_rounds=np.array([t.round for t in d.truths], dtype=np.int64),
-            x_star=np.array([t.x_star for t in d.truths], dtype=np.float64).reshape(len(d.truths), -1),
+            truths=d.truths,
             sample_every=d.sample_every,
             digests=d.digests,
             **_faults_of(d, np.array(sender_index, dtype=np.int64)[column], indptr, links.keys),

@@ -391,16 +391,32 @@ class Trajectory:
             "scaled": fs.factor is not None,
         }
 
-    def add_extremes(self, k: int, max_e: float, min_e: float, x: np.ndarray | None = None) -> None:
+    @property
+    def counted(self) -> np.ndarray | None:
+        """The nodes the current segment's error metrics count (None: all)."""
+        return self._counted
+
+    @property
+    def far(self) -> np.ndarray | None:
+        """The nodes of the current fault segment without a path to a live
+        source (``far_min``), None if there are none."""
+        return self._far
+
+    def add_extremes(
+        self, k: int, max_e: float, min_e: float, x: np.ndarray | None = None, far: float | None = None
+    ) -> None:
         """Round k known by its error extremes (max and min of x − x* over the
         nodes the segment counts): combined from the hosts' digests
         (``orchestrator.collector``) or a recording's per-round rounds
         (``recorder.info``). ``x``: round k's states if known, kept when k is a
         recorded round; without them that row of ``rec_x`` (and x(0) at round
-        0) stays NaN, for the caller to fill. Fault segments' unreachable
-        growth (``far_min``) is not known."""
+        0) stays NaN, for the caller to fill. ``far``: the smallest state of
+        the fault segment's unreachable nodes (``far_min``), if known."""
         self.enter(k)
         self.max_e[k], self.min_e[k] = max_e, min_e
+        if far is not None and self._far is not None:
+            assert self.far_min is not None
+            self.far_min[k] = far
         self._keep(k, x)
 
     def _keep(self, k: int, x: np.ndarray | None) -> None:

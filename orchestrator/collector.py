@@ -156,7 +156,10 @@ class StateCollector:
 
 
 class DigestCollector:
-    """Rounds from the hosts' digests on ``host/*/digest`` (a run without faults)."""
+    """Rounds from the hosts' digests on ``host/*/digest``."""
+
+    #: Digests kept per host while an earlier one is missing (asked for again meanwhile).
+    AHEAD = 256
 
     def __init__(self, hosts: dict[str, np.ndarray], traj: Trajectory, rounds: int, sampled: bool) -> None:
         """``hosts``: host id -> the node indices of its agents (its slice order);
@@ -165,12 +168,17 @@ class DigestCollector:
         self.host_next = dict.fromkeys(hosts, 0)  # per host, the next round its digest must start at
         self.max_e = np.full(rounds + 1, -np.inf)
         self.min_e = np.full(rounds + 1, np.inf)
+        self.far_min = np.full(rounds + 1, np.inf)
         self.count = np.zeros(rounds + 1, dtype=np.int64)  # hosts heard from, per round
         self.samples: dict[int, np.ndarray] = {}
         self.sampled = set(traj.rec_rounds.tolist()) if sampled else set()
         self.next = 0  # the next round to hand to the trajectory
         self.digests = 0
         self.dropped: Counter[str] = Counter()
+        self.version = 0  # the truth version in force (one more per host death)
+        self.cuts: dict[int, int] = {}  # version -> the round its truth differs from
+        self.ahead: dict[str, list[Digest]] = {h: [] for h in hosts}
+        self.retired: dict[str, int] = {}  # dead host -> the round it counts nothing from
 
     @property
     def done(self) -> bool:
@@ -178,13 +186,17 @@ class DigestCollector:
 
     def late(self) -> list[str]:
         """The hosts whose digest of round ``next`` has not arrived."""
-        return [h for h, k in self.host_next.items() if k <= self.next]
+        return [h for h, k in self.host_next.items() if k <= self.next and h not in self.retired]
+
+    def gaps(self) -> dict[str, tuple[int, int]]:
+        """Per host with a digest missing before the ones kept: the rounds
+        (from, to) to ask it for again (``host/<H>/digests``)."""
+        return {h: (self.host_next[h], q[0].round) for h, q in self.ahead.items() if q}
 
     def add(self, key: str, payload: bytes) -> None:
         """One digest as received (anything invalid is counted, not kept)."""
         host = keys.host_of_stats_key(key)
-        agents = self.hosts.get(host)
-        if agents is None:
+        if host not in self.hosts:
             self.dropped["unknown_host"] += 1
             return
         try:
@@ -192,29 +204,95 @@ class DigestCollector:
         except MessageError:
             self.dropped["malformed"] += 1
             return
-        a, b = d.round, d.round + len(d.max_e)
-        want = [k for k in range(a, min(b, self.n_rounds + 1)) if k in self.sampled]
         if d.host != host:
             self.dropped["host_mismatch"] += 1
-        elif a != self.host_next[host] or b > self.n_rounds + 1:
+        elif d.version > self.version:
+            self.dropped["unknown_version"] += 1
+        elif d.round + len(d.max_e) > self.n_rounds + 1:
             self.dropped["out_of_sequence"] += 1
-        elif [s.round for s in d.samples] != want or any(len(s.x) != len(agents) for s in d.samples):
-            self.dropped["bad_samples"] += 1
         else:
-            self.digests += 1
-            self.host_next[host] = b
-            np.maximum(self.max_e[a:b], d.max_e, out=self.max_e[a:b])
-            np.minimum(self.min_e[a:b], d.min_e, out=self.min_e[a:b])
-            self.count[a:b] += 1
-            for s in d.samples:
-                x = self.samples.setdefault(s.round, np.full(self.traj.topo.n, np.nan))
-                x[agents] = s.x
-            self._flush()
+            self._take(host, d)
+
+    def _take(self, host: str, d: Digest) -> None:
+        """A digest that parsed: in sequence, its rounds still valid (a later
+        truth version supersedes the rounds from its cut on) go in; one that
+        comes after a missing one waits (``gaps``)."""
+        a, b = d.round, d.round + len(d.max_e)
+        valid = min([b, *(c for v, c in self.cuts.items() if v > d.version)])
+        nxt = self.host_next[host]
+        if a > nxt:
+            q = self.ahead[host]
+            if len(q) >= self.AHEAD:
+                self.dropped["out_of_sequence"] += 1
+                return
+            q.append(d)
+            q.sort(key=lambda x: x.round)
+            return
+        if valid <= nxt:
+            self.dropped["superseded" if valid < b else "duplicate"] += 1
+            return
+        lo = nxt
+        want = [k for k in range(lo, valid) if k in self.sampled]
+        got = [s for s in d.samples if lo <= s.round < valid]
+        agents = self.hosts[host]
+        if [s.round for s in got] != want or any(len(s.x) != len(agents) for s in got):
+            self.dropped["bad_samples"] += 1
+            return
+        self.digests += 1
+        i, j = lo - a, valid - a
+        mx = np.array(d.max_e[i:j])
+        mn = np.array(d.min_e[i:j])
+        counted = np.ones(j - i, dtype=bool)
+        counted[[k - lo for k in d.empty if lo <= k < valid]] = False
+        np.maximum(self.max_e[lo:valid], np.where(counted, mx, -np.inf), out=self.max_e[lo:valid])
+        np.minimum(self.min_e[lo:valid], np.where(counted, mn, np.inf), out=self.min_e[lo:valid])
+        for k, f in d.far:
+            if lo <= k < valid:
+                self.far_min[k] = min(self.far_min[k], f)
+        self.count[lo:valid] += 1
+        self.host_next[host] = valid
+        for s in got:
+            x = self.samples.setdefault(s.round, np.full(self.traj.topo.n, np.nan))
+            x[agents] = s.x
+        self._flush()
+        q = self.ahead[host]
+        while q and q[0].round <= self.host_next[host]:
+            self._take(host, q.pop(0))
 
     def add_many(self, keys: list[str], payloads: list[bytes]) -> None:
         """Digests as received, in order."""
         for key, payload in zip(keys, payloads, strict=True):
             self.add(key, payload)
+
+    def rewind(self, version: int, k: int) -> None:
+        """A host's death changed the truth from round k on (``version``):
+        every host's rounds from k are taken again, from digests of that
+        version (the hosts digest them again) or ``fill``. Round k is not
+        assembled yet: it waits for the dead host's agents."""
+        assert k >= self.next, f"rewind to round {k}, already assembled up to {self.next - 1}"
+        self.version = version
+        self.cuts[version] = k
+        self.max_e[k:], self.min_e[k:], self.far_min[k:], self.count[k:] = -np.inf, np.inf, np.inf, 0
+        for r in [r for r in self.samples if r >= k]:
+            del self.samples[r]
+        for h in self.hosts:
+            self.host_next[h] = min(self.host_next[h], k)
+            self.ahead[h] = [d for d in self.ahead[h] if d.version == version]
+        for r in self.retired.values():
+            self.count[max(r, k) :] += 1
+
+    def fill(self, d: Digest) -> None:
+        """A digest the orchestrator made of a dead host's states (the
+        recorder's) for the rounds its own digests did not cover."""
+        self._take(d.host, d)
+
+    def retire(self, host: str, k: int) -> None:
+        """A dead host counts nothing from round k on (its agents crashed)."""
+        assert self.host_next[host] >= k, f"host {host} retired at {k}, covered up to {self.host_next[host]}"
+        self.retired[host] = k
+        self.count[k:] += 1
+        self.ahead[host] = []
+        self._flush()
 
     def counts(self) -> dict[str, int]:
         return {"digests": self.digests}
@@ -227,5 +305,9 @@ class DigestCollector:
         n_hosts = len(self.hosts)
         while self.next <= self.n_rounds and self.count[self.next] == n_hosts:
             k = self.next
-            self.traj.add_extremes(k, float(self.max_e[k]), float(self.min_e[k]), self.samples.pop(k, None))
+            hi, lo = float(self.max_e[k]), float(self.min_e[k])
+            if hi == -np.inf:  # nobody counted in round k (every node killed, frozen or cut off)
+                hi = lo = 0.0
+            far = float(self.far_min[k]) if self.far_min[k] < np.inf else None
+            self.traj.add_extremes(k, hi, lo, self.samples.pop(k, None), far)
             self.next = k + 1

@@ -53,12 +53,15 @@ import numpy as np
 import zenoh
 
 import net
+from dbmc import digest as digest_mod
 from dbmc import keys, runconfig
 from dbmc.errors import DbmcError
 from dbmc.faults import PublishPlan
 from dbmc.messages import (
     Claim,
+    DigestTruth,
     Event,
+    Heard,
     HostStats,
     MessageError,
     RunDescription,
@@ -66,6 +69,7 @@ from dbmc.messages import (
     Stop,
     TimelineEntry,
     Truth,
+    decode_heard,
 )
 from dbmc.perturb import Perturbation
 from dbmc.scenario import Prepared
@@ -97,6 +101,9 @@ STALL_S = 5.0
 DRAIN_S = 0.25
 #: Seconds a realtime run starts after ctrl/start, so every host has it by t0.
 REALTIME_LEAD_S = 0.5
+#: A live host's digest missing this long (or one missing before others that
+#: came) is asked for again from the host, at most this often per host.
+REFETCH_S = 1.0
 
 
 class SwarmFailed(Exception):
@@ -173,10 +180,21 @@ class Swarm:
             bounds,
             p.faults,
         )
-        # The rule of orchestrator.collector: digests only when the run can see no fault.
-        self.by_digest = not p.faults and opts.on_host_failure == "stop"
+        # The rule of orchestrator.collector: digests, unless a host's death
+        # becomes faults that only the states would show (no recorder of ours
+        # to ask for them, or a realtime run).
+        self.by_digest = opts.on_host_failure == "stop" or (
+            opts.record is not None and sc.run.clock == "lockstep"
+        )
         # States of the recorded rounds from the digests only when no recording of ours has them.
         self.sampled = self.by_digest and opts.record is None
+        # The digests' truth rows under faults (dbmc.digest); None: the truth messages'.
+        self.rows = digest_mod.truth_rows(p, p.faults) if self.by_digest and p.faults else None
+        self.digest_version = 0
+        self.heard: dict[str, dict[int, Heard]] = {}  # dead host -> what the recorder held of its agents
+        self.fills: dict[str, tuple[int, np.ndarray]] = {}  # dead host -> (first round, states) filled in
+        self.refetched = 0  # digests asked for again from their hosts
+        self._asked: dict[str, float] = {}  # host -> when its digests were last asked for again
         self.collector: StateCollector | DigestCollector
         if self.by_digest:
             self.collector = DigestCollector(
@@ -299,7 +317,8 @@ class Swarm:
             reason,
             result,
             self.stats,
-            {**self.collector.counts(), "dropped": self._dropped()},
+            {**self.collector.counts(), **({"refetched": self.refetched} if self.by_digest else {}),
+             "dropped": self._dropped()},
             self.endpoint,
             time.monotonic() - t_begin,
             self.run_s,
@@ -346,7 +365,14 @@ class Swarm:
         every = self.traj.stride if self.sampled else 0
         self.slices = {
             h: runconfig.host_slice(
-                p, run, [int(i) for i in hp.agents], truths, every, restarts, self.by_digest
+                p,
+                run,
+                [int(i) for i in hp.agents],
+                truths,
+                every,
+                restarts,
+                self.by_digest,
+                None if self.rows is None else digest_mod.slices(self.rows, hp.agents),
             ).encode()
             for h, hp in self.hosts.items()
         }
@@ -503,20 +529,21 @@ class Swarm:
         waiting for the GIL would hold up its routing for everyone."""
         col, sub, rounds = self.collector, self.feed, self.p.rounds
         last_check = 0.0
-        progressed = time.monotonic()
+        progressed = self._progressed = time.monotonic()
         while not col.done:
             before = col.next
             if not self._take(batch.drain(sub, BURST)):
                 time.sleep(POLL_S)
             now = time.monotonic()
             if col.next != before:
-                progressed = now
+                progressed = self._progressed = now
             if now - last_check > CHECK_S:
                 last_check = now
                 self._pump_ctrl(0)
                 self._check_router(now)
                 self._check_recorder(now)
                 self._check_hosts(started=True)
+                self._refetch(now)
                 self._check_stalled(now - progressed)
                 if self.opts.progress is not None:
                     self.opts.progress(col.next, rounds + 1)
@@ -738,9 +765,8 @@ class Swarm:
 
         self._drain()  # the last rounds the dead host's agents sent, as every receiver got them
         p, col, hp = self.p, self.collector, self.hosts[h]
-        assert isinstance(col, StateCollector)  # on_host_failure continue: followed from the states
         dt = p.scenario.run.dt
-        last = {int(i): int(col.last[i]) for i in hp.agents}
+        last = self._last_rounds(h)
         # A host with a link from a dead agent blocks at step L + delay + 1 at
         # the latest, whatever the timing: the kill comes after, so it reaches
         # every host that it concerns before that host gets there.
@@ -756,7 +782,10 @@ class Swarm:
             tuple(sorted([*self.schedule.faults, *new], key=lambda f: f.round)), self.schedule.draw
         )
         self.traj.add_faults(self.schedule)
-        col.set_plan(PublishPlan(self.schedule, p.topo.n, p.rounds))
+        if isinstance(col, StateCollector):
+            col.set_plan(PublishPlan(self.schedule, p.topo.n, p.rounds))
+        else:
+            self._digests_after_death(h, last)
         # The kill first: until the crash arrives too, a host still waits for
         # the dead agents, so it cannot step past the kill round without it.
         for f in sorted(new, key=lambda f: f.kind != "kill"):
@@ -770,8 +799,128 @@ class Swarm:
             "crash_rounds": sorted({f.round for f in new if f.kind == "crash"}),
             "kill_round": kill_round,
             "detect_s": detected - since,  # from its tokens' loss (or its exit) to the announcement
-            "published": int(col.seen[hp.agents].sum()),
+            "published": self._dead_published(h),
         }
+
+    def _last_rounds(self, h: str) -> dict[int, int]:
+        """Per agent of dead host h (node index), the last round the router
+        forwarded from it: the StateCollector's, or on the digest path the
+        recorder's (``recorder/heard``), at least what h's digests covered."""
+        col, agents = self.collector, self.hosts[h].agents
+        if isinstance(col, StateCollector):
+            return {int(i): int(col.last[i]) for i in agents}
+        covered = col.host_next[h] - 1
+        heard = self._ask_heard(h, max(0, covered))
+        self.heard[h] = heard
+        return {int(i): max(covered, heard[int(i)].last) for i in agents}
+
+    def _ask_heard(self, h: str, first: int) -> dict[int, Heard]:
+        """What the recorder holds of dead host h's agents, states from round
+        ``first``: asked until two answers DRAIN_S apart agree (what the
+        router still held for the recorder is in by then)."""
+        agents = [int(i) for i in self.hosts[h].agents]
+        selector = keys.heard_selector(self.run_id, agents, first)
+        before: dict[int, Heard] | None = None
+        deadline = time.monotonic() + 10 * GRACE_S
+        problem = "no answer"
+        while time.monotonic() < deadline:
+            got: dict[int, Heard] | None = None
+            for reply in self.session.get(selector, timeout=GRACE_S):
+                if reply.ok is None:
+                    problem = reply.err.payload.to_string()
+                    continue
+                try:
+                    got = {x.index: x for x in decode_heard(reply.ok.payload.to_bytes())}
+                except MessageError as exc:
+                    problem = str(exc)
+            if got is not None and set(got) == set(agents):
+                if before is not None and all(got[i].last == before[i].last for i in agents):
+                    return got
+                before = got
+            time.sleep(DRAIN_S)
+        raise SwarmFailed(
+            f"agent host {h} died and the recorder did not say which rounds it took from its agents "
+            f"({selector}: {problem}); the crash rounds are unknown; run with --on-host-failure stop"
+        )
+
+    def _digests_after_death(self, h: str, last: dict[int, int]) -> None:
+        """The digest path after host h died: the truth changes from its
+        agents' first crash round c on, so every live host gets its new truth
+        (``ctrl/truth/<H>``) and digests the rounds from c again; h's rounds
+        its digests did not cover are digested here from the recorder's states
+        (``fill``); from its last crash round on, h counts nothing."""
+        col = self.collector
+        assert isinstance(col, DigestCollector)
+        p = self.p
+        c = min(last.values()) + 1
+        self.digest_version += 1
+        rows = digest_mod.truth_rows(p, self.schedule)
+        col.rewind(self.digest_version, c)
+        for h2, hp in self.hosts.items():
+            if h2 == h or h2 in self.failures:
+                continue
+            key = keys.digest_truth(self.run_id, h2)
+            msg = DigestTruth(h2, self.digest_version, c, digest_mod.slices(rows, hp.agents))
+            pub = net.Stamped(self.session.declare_publisher(key, **net.RELIABLE))
+            pub.put(msg.encode())
+            self._stack.callback(pub.undeclare)
+        first = col.host_next[h]
+        end = max(last.values()) + 1
+        heard = self.heard[h]
+        agents = self.hosts[h].agents
+        xs = np.full((max(0, end - first), len(agents)), np.nan)
+        for j, i in enumerate(agents.tolist()):
+            got = dict(zip(heard[i].rounds, heard[i].x, strict=True))
+            held = got.get(first - 1, np.nan)
+            for r in range(first, min(end, last[i] + 1)):
+                held = got.get(r, held)  # a round it did not publish (frozen) holds its state
+                xs[r - first, j] = held
+        self.fills[h] = (first, xs)
+        for dead, (k0, done) in self.fills.items():
+            if dead in col.retired and col.retired[dead] > c:  # an earlier death's fill, under the new truth
+                self._fill(dead, k0, done, rows)
+        self._fill(h, first, xs, rows)
+        col.retire(h, end)
+
+    def _fill(self, h: str, first: int, xs: np.ndarray, rows: list[digest_mod.Row]) -> None:
+        """Host h's states of rounds first .. as a digest into the collector,
+        from the round it is to start at."""
+        col = self.collector
+        assert isinstance(col, DigestCollector)
+        k = col.host_next[h]
+        if k >= first + len(xs):
+            return
+        tr = digest_mod.Truths.of(digest_mod.slices(rows, self.hosts[h].agents), len(self.hosts[h].agents))
+        every = self.traj.stride if self.sampled else 0
+        col.fill(digest_mod.digest(h, k, list(xs[k - first :]), tr, col.version, every, self.p.rounds))
+
+    def _dead_published(self, h: str) -> int:
+        """States dead host h published: those the orchestrator saw, or on
+        the digest path those the recorder took from it."""
+        col = self.collector
+        if isinstance(col, StateCollector):
+            return int(col.seen[self.hosts[h].agents].sum())
+        return sum(x.count for x in self.heard[h].values())
+
+    def _refetch(self, now: float) -> None:
+        """Digests lost on the way (a router outage): a host whose next digest
+        is missing before others that came, or late REFETCH_S while it is
+        alive, is asked for those rounds again (``host/<H>/digests``)."""
+        col = self.collector
+        if not isinstance(col, DigestCollector) or self.router_lost is not None:
+            return
+        wanted = dict(col.gaps())
+        if now - self._progressed > REFETCH_S:
+            for h in col.late():
+                wanted.setdefault(h, (col.host_next[h], None))  # type: ignore[arg-type]
+        for h, (first, to) in wanted.items():
+            if h in self.failures or h in self.lost or now - self._asked.get(h, 0.0) < REFETCH_S:
+                continue
+            self._asked[h] = now
+            replies = [r.ok for r in self.session.get(keys.digests_selector(self.run_id, h, first, to),
+                                                      timeout=REFETCH_S) if r.ok is not None]
+            self.refetched += len(replies)
+            self._take(replies)
 
     def _published(self) -> int:
         """States the hosts sent: their stats, and for a dead host what the
@@ -779,10 +928,13 @@ class Swarm:
         sent = sum(int(s["sent"]) for s in self.stats.values())
         col = self.collector
         if not isinstance(col, StateCollector):
-            # Followed from digests: a dead host published at least the rounds
-            # its digests covered (the recorder raises this to what it holds).
+            # Followed from digests: a dead host published what the recorder
+            # took from it; one not handled as dead at least the rounds its
+            # digests covered (the recorder raises this to what it holds).
             return sent + sum(
-                col.host_next[h] * len(hp.agents) for h, hp in self.hosts.items() if h not in self.stats
+                self._dead_published(h) if h in self.heard else col.host_next[h] * len(hp.agents)
+                for h, hp in self.hosts.items()
+                if h not in self.stats
             )
         seen = col.seen
         return sent + sum(int(seen[hp.agents].sum()) for h, hp in self.hosts.items() if h not in self.stats)
@@ -840,12 +992,14 @@ class Swarm:
         assert path is not None
         fix = "run with --no-record to take them from the hosts' digests"
         try:
-            rec, stats = info.trajectory(reader.read(path), self.p)
+            # The faults a host's death added are the run's too.
+            rec, stats = info.trajectory(reader.read(path), dataclasses.replace(self.p, faults=self.schedule))
         except DbmcError as exc:
             raise SwarmFailed(f"the run's states cannot be read from {path} ({exc}); {fix}") from None
         published = sum(int(s["sent"]) for s in self.stats.values())
+        published += sum(self._dead_published(h) for h in self.failures)
         held = (result.rounds + 1) * self.p.topo.n - int(stats["missing"])
-        complete = len(self.stats) == len(self.hosts) and held == published
+        complete = all(h in self.stats or h in self.failures for h in self.hosts) and held == published
         if rec is None or rec.rounds != result.rounds or not complete:
             raise SwarmFailed(
                 f"the recording {path} holds {held} distinct state(s) of the {published} the hosts "

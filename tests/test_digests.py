@@ -115,7 +115,10 @@ def test_digests_it_must_not_believe_are_dropped_and_counted() -> None:
         "malformed": (keys.host("t", "h0", "digest"), b"{}"),
         "unknown_host": (keys.host("t", "h7", "digest"), digests["h0"][0]),
         "host_mismatch": (keys.host("t", "h1", "digest"), digests["h0"][0]),
-        "out_of_sequence": (keys.host("t", "h0", "digest"), digests["h0"][1]),
+        "out_of_sequence": (  # past the run's last round
+            keys.host("t", "h0", "digest"),
+            Digest("h0", p.rounds, first.max_e, first.min_e, ()).encode(),
+        ),
         "bad_samples": (
             keys.host("t", "h0", "digest"),
             Digest("h0", 0, first.max_e, first.min_e, first.samples[1:]).encode(),
@@ -125,8 +128,96 @@ def test_digests_it_must_not_believe_are_dropped_and_counted() -> None:
         col.add(key, payload)
     assert dict(col.dropped) == dict.fromkeys(bad, 1)
     assert col.next == 0 and col.digests == 0
+    # One after a missing one waits, and says which rounds to ask its host for again.
+    col.add(keys.host("t", "h0", "digest"), digests["h0"][1])
+    assert col.gaps() == {"h0": (0, len(first.max_e))} and col.digests == 0
     for h, msgs in digests.items():
         for m in msgs:
             col.add(keys.host("t", h, "digest"), m)
-    assert col.done
+    assert col.done and not col.gaps()
+    assert dict(col.dropped) == {**dict.fromkeys(bad, 1), "duplicate": 1}  # h0's second, given twice
     assert_bitwise(col.traj.result(), reference(p))
+
+
+FAULTS = [
+    {"t": 0.2, "kill": ["3", "4"]},
+    {"t": 0.3, "freeze": ["7"]},
+    {"t": 0.35, "cut": [["1", "2"]]},
+    {"t": 0.5, "thaw": ["7"]},
+    {"t": 0.6, "restart": ["3", "4"], "state": "uniform"},
+    {"t": 0.7, "partition": [["1", "2", "5"], ["9", "10", "11"]]},
+    {"t": 0.8, "heal_partition": True},
+]
+
+
+def faulty(n_groups: int) -> tuple[scenario.Prepared, list[np.ndarray]]:
+    sc = scenario.from_dict(
+        {
+            "name": "digests-faults",
+            "seed": 4,
+            "graph": {"kind": "line", "n": 12},
+            "sources": ["1"],
+            "protocol": {"kind": "ppt", "Ts": 0.25},
+            "initial": {"kind": "overestimate"},
+            "links": {"delay": 1},
+            "run": {"duration": 1.0, "dt": 0.01},
+            "timeline": FAULTS,
+        }
+    )
+    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    return p, split(p.topo, n_groups)
+
+
+def states_with_faults(p: scenario.Prepared) -> np.ndarray:
+    """(rounds + 1, n) states of the reference run with its faults, every round."""
+    from dbmc.simulate import run
+
+    sc = p.scenario
+    sim = Simulation(
+        p.topo, p.gain, p.truth.sources, p.x0, sc.run.dt, p.links, sc.perturbation, faults=p.faults
+    )
+    out = np.empty((p.rounds + 1, p.topo.n))
+    step = sim.step
+
+    def keep() -> None:
+        out[k_of[0]] = sim.x
+        k_of[0] += 1
+        step()
+
+    k_of = [0]
+    sim.step = keep  # type: ignore[method-assign]
+    run(sim, p.rounds)
+    out[p.rounds] = sim.x
+    return out
+
+
+def test_digests_under_scheduled_faults_are_the_state_path_bit_for_bit() -> None:
+    """The truth in force and the counted nodes of every fault segment (the
+    rows of dbmc.digest.truth_rows) give, combined, the extremes, the
+    unreachable growth and the summary of the states' trajectory."""
+    from dbmc.digest import slices, truth_rows
+    from dbmc.summary import summary
+
+    p, groups = faulty(3)
+    xs = states_with_faults(p)
+    rows = truth_rows(p, p.faults)
+    traj = Trajectory(p.topo, p.gain, p.scenario.run.dt, p.truth.sources, p.rounds, p.events, 100e6,
+                      None, p.faults)
+    col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, True)
+    truths = truth_messages(p, traj)
+    for h, g in enumerate(groups):
+        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, rows=slices(rows, g))
+        dg = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
+        for k in range(p.rounds + 1):
+            dg.add(k, xs[k, g])
+            if dg.pending == 9 or k == p.rounds:
+                col.add(keys.host("t", f"h{h}", "digest"), dg.take().encode())  # type: ignore[union-attr]
+    assert col.done and not col.dropped
+    ref = reference(p)
+    got = col.traj.result()
+    assert np.array_equal(got.max_e, ref.max_e) and np.array_equal(got.min_e, ref.min_e)
+    assert ref.far_min is not None and got.far_min is not None
+    assert np.array_equal(np.isnan(got.far_min), np.isnan(ref.far_min))
+    assert np.array_equal(got.far_min[~np.isnan(ref.far_min)], ref.far_min[~np.isnan(ref.far_min)])
+    assert np.array_equal(np.isnan(got.rec_x), np.isnan(ref.rec_x))
+    assert summary(p, got) == summary(p, ref)
