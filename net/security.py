@@ -113,6 +113,8 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]]) -> dict[str, Any]:
             [root],
         ),
         _rule("recorder-token", ["liveliness_token"], ["ingress"], [keys.recorder_alive(run)]),
+        # recorder/heard: the orchestrator asks it when a host dies (the digest path)
+        _rule("recorder-heard", ["declare_queryable", "reply"], ["ingress"], [keys.recorder(run, "heard")]),
         _rule(
             "host-read",
             ["declare_subscriber", "declare_liveliness_subscriber", "query", "liveliness_query"],
@@ -124,13 +126,13 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]]) -> dict[str, Any]:
     subjects = [{"id": r, "cert_common_names": [r]} for r in ("orchestrator", "recorder")]
     policies = [
         {"rules": ["members-read", "orchestrator"], "subjects": ["orchestrator"]},
-        {"rules": ["members-read", "recorder-read", "recorder-token"], "subjects": ["recorder"]},
+        {"rules": ["members-read", "recorder-read", "recorder-token", "recorder-heard"], "subjects": ["recorder"]},
     ]
     for h, nodes in hosts.items():
         rules.append(
             _rule(
                 f"put-{h}",
-                ["put"],
+                ["put", "declare_queryable", "reply"],  # host/<H>/digests: lost digests asked for again
                 ["ingress"],
                 [keys.state(run, n) for n in nodes] + [keys.host(run, h, "**")],
             )

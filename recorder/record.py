@@ -40,7 +40,7 @@ import zenoh
 import net
 from dbmc import keys, wire
 from dbmc.errors import DbmcError
-from dbmc.messages import Event, MessageError, RunDescription, Stop, Truth
+from dbmc.messages import Event, Heard, MessageError, RunDescription, Stop, Truth, encode_heard
 from dbmc_io import files
 from net import batch, security
 from recorder import graph as graph_mod
@@ -70,6 +70,13 @@ REJECT_CAP = 1000
 #: node cannot be a genuine one: in lockstep a node runs at most (hops × (delay
 #: + 1)) rounds ahead of another, in realtime all tick on one clock.
 AHEAD = 1024
+#: Rounds of states kept per agent for ``recorder/heard``: when a host dies,
+#: the orchestrator (following the digests) takes from here its agents' last
+#: rounds and the states its digests did not cover: at most the burst under
+#: way (a host sends a digest every 32 rounds, ``agent.host.DIGEST_ROUNDS``,
+#: or sooner) and the one lost with its link, so 2 bursts; 4 leave room.
+#: 16 bytes a round: 2 KB per agent.
+HEARD = 4 * 32
 
 
 def max_payload(n: int) -> int:
@@ -338,6 +345,22 @@ class Recorder:
         self.cpu_last = 0.0
         self.stop: Stop | None = None
         self.last_message = time.monotonic()
+        self.taken = np.zeros(self.n, dtype=np.int64)  # states accepted per node
+        self.ring_r = np.full((self.n, HEARD), -1, dtype=np.int64)  # per node, round of slot k % HEARD
+        self.ring_x = np.zeros((self.n, HEARD))
+
+    def heard(self, agents: list[int], first: int) -> bytes:
+        """The answer to ``recorder/heard``: per agent (node index) its last
+        round, how many states were taken, and those of rounds >= ``first``
+        still in the ring."""
+        out = []
+        for i in agents:
+            r = self.ring_r[i]
+            keep = np.flatnonzero(r >= first)
+            keep = keep[np.argsort(r[keep])]
+            out.append(Heard(i, int(self.last[i]), int(self.taken[i]), tuple(r[keep].tolist()),
+                             tuple(self.ring_x[i, keep].tolist())))
+        return encode_heard(out)
 
     def on_sample(self, key: str, payload: bytes, recv_ns: int, now: float) -> None:
         self.last_message = now
@@ -424,6 +447,9 @@ class Recorder:
         np.maximum.at(self.last, nodes, r)
         self.newest = max(self.newest, int(r.max()))
         x = rec["x"]
+        np.add.at(self.taken, nodes, 1)
+        self.ring_r[nodes, r % HEARD] = r
+        self.ring_x[nodes, r % HEARD] = x
         e = self.live.truths.errors(r, nodes, x)
         self.log.states(keys_, self.ids, nodes, recv_ns, r, rec["t"], x, rec["epoch"], e)
         self._state_time(recv_ns)
@@ -446,6 +472,9 @@ class Recorder:
             return
         self.last[i] = s.round
         self.newest = max(self.newest, s.round)
+        self.taken[i] += 1
+        self.ring_r[i, s.round % HEARD] = s.round
+        self.ring_x[i, s.round % HEARD] = s.x
         ts = self.live.truths.at(s.round)
         e = None if ts is None else s.x - ts.values[i]
         self.log.state(key, self.ids[i], i, recv_ns, s.round, s.t, s.x, s.epoch, e)
@@ -615,11 +644,12 @@ def _record(
         log.flush()
         # From here on a signal finishes the file properly.
         signals.install()
+        heard = session.declare_queryable(keys.recorder(run, "heard"), zenoh.handlers.FifoChannel(64))
         token = session.liveliness().declare_token(keys.recorder_alive(run))
         if stream is not None:
             for url, hint in zip(stream.urls, stream.hints, strict=True):
                 print(f"recorder: web viewer at {url}\nrecorder: {hint}", file=sys.stderr, flush=True)
-        reason = _loop(sub, rec, args, signals.caught, watch)
+        reason = _loop(sub, rec, args, signals.caught, watch, heard)
         rec.tick(time.monotonic(), everything=True)
         rec.live.settle_events()
         counts = rec.counts(reason)
@@ -634,6 +664,7 @@ def _record(
             stream.stop_viewer()
         if token is not None:
             token.undeclare()
+            heard.undeclare()
         orch.undeclare()
         if server is not None:
             server.stop()
@@ -686,13 +717,19 @@ class OrchestratorWatch:
 
 
 def _loop(
-    sub: Any, rec: Recorder, args: argparse.Namespace, signalled: list[str], watch: OrchestratorWatch
+    sub: Any,
+    rec: Recorder,
+    args: argparse.Namespace,
+    signalled: list[str],
+    watch: OrchestratorWatch,
+    heard: Any,
 ) -> str:
     """Receive until stopped; returns why."""
     stop_deadline: float | None = None
     while True:
         if not _take(sub, rec):
             time.sleep(0.002)
+        _answer_heard(heard, sub, rec)
         now = time.monotonic()
         rec.tick(now)
         gone = None if rec.stop is not None else watch.check(rec, now)
@@ -718,6 +755,27 @@ def _loop(
                 return f"{rec.stop.reason} (drain timeout)"
         if args.idle_timeout > 0 and now - rec.last_message >= args.idle_timeout:
             return "idle"
+
+
+def _answer_heard(heard: Any, sub: Any, rec: Recorder) -> None:
+    """Queries on ``recorder/heard``, answered once what had already arrived
+    is taken in (for at most a second: the answer says how far it got)."""
+    query = heard.try_recv()
+    while query is not None:
+        deadline = time.monotonic() + 1.0
+        while _take(sub, rec) and time.monotonic() < deadline:
+            continue
+        try:
+            agents = [int(a) for a in (query.parameters.get("agents") or "").split(",") if a]
+            first = int(query.parameters.get("from") or "0")
+            if not agents or not all(0 <= i < rec.n for i in agents):
+                raise ValueError
+        except ValueError:
+            query.reply_err(f"give agents=I,J,.. (node indices below {rec.n}) and from=K (a round)")
+        else:
+            query.reply(query.key_expr, rec.heard(agents, first))
+        query.drop()  # the final reply: the asker need not wait for its timeout
+        query = heard.try_recv()
 
 
 def _take(sub: Any, rec: Recorder) -> int:
