@@ -126,7 +126,10 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]]) -> dict[str, Any]:
     subjects = [{"id": r, "cert_common_names": [r]} for r in ("orchestrator", "recorder")]
     policies = [
         {"rules": ["members-read", "orchestrator"], "subjects": ["orchestrator"]},
-        {"rules": ["members-read", "recorder-read", "recorder-token", "recorder-heard"], "subjects": ["recorder"]},
+        {
+            "rules": ["members-read", "recorder-read", "recorder-token", "recorder-heard"],
+            "subjects": ["recorder"],
+        },
     ]
     for h, nodes in hosts.items():
         rules.append(

@@ -998,7 +998,13 @@ class Swarm:
             raise SwarmFailed(f"the run's states cannot be read from {path} ({exc}); {fix}") from None
         published = sum(int(s["sent"]) for s in self.stats.values())
         published += sum(self._dead_published(h) for h in self.failures)
-        held = (result.rounds + 1) * self.p.topo.n - int(stats["missing"])
+        n, rounds = self.p.topo.n, result.rounds
+        if self.schedule:  # killed and frozen nodes publish nothing (info.trajectory's "missing" says so too)
+            plan = PublishPlan(self.schedule, n, rounds)
+            expected = sum(plan.count(k) for k in range(rounds + 1))
+        else:
+            expected = (rounds + 1) * n
+        held = expected - int(stats["missing"])
         complete = all(h in self.stats or h in self.failures for h in self.hosts) and held == published
         if rec is None or rec.rounds != result.rounds or not complete:
             raise SwarmFailed(

@@ -7,7 +7,9 @@ Each case is one small, short swarm; together they stay near a minute.
 
 from __future__ import annotations
 
+import json
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +18,7 @@ import pytest
 
 from dbmc.faults import PublishPlan
 from dbmc.summary import summary
-from tests.test_swarm import launch_json, prepared, total, write
+from tests.test_swarm import finish, launch_json, prepared, total, write
 
 GRID = """
 name = "{name}"
@@ -112,10 +114,23 @@ def assert_same_with_nan(npz: Path, p: object) -> None:
         assert np.max(np.abs(have[ok] - want[ok]), initial=0.0) <= 1e-12, name
 
 
+def launch_recorded(procs: list[subprocess.Popen[bytes]], *args: str) -> dict[str, Any]:
+    """``launch_json`` with the recorder on (``--record`` in ``args``)."""
+    cmd = [sys.executable, "-m", "dbmc_cli", "launch", "--no-progress", "--json", *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    procs.append(proc)
+    code, out, err = finish(proc)
+    assert out, f"dbmc launch exited {code} without a report: {err}"
+    doc = json.loads(out)
+    assert doc["reason"] == "done", doc["error"] or err
+    return doc
+
+
 def check_case(
     tmp_path: Path, procs: list[subprocess.Popen[bytes]], sc: Path, n_procs: int, *extra: str
 ) -> dict[str, Any]:
-    doc = launch_json(procs, str(sc), "--procs", str(n_procs), "--out", str(tmp_path / "swarm.npz"), *extra)
+    run = launch_recorded if "--record" in extra else launch_json
+    doc = run(procs, str(sc), "--procs", str(n_procs), "--out", str(tmp_path / "swarm.npz"), *extra)
     p = prepared(sc)
     assert_same_with_nan(tmp_path / "swarm.npz", p)
     from dbmc.simulate import reference
@@ -143,19 +158,27 @@ def test_lockstep_swarm_with_faults_equals_the_reference(
     check_case(tmp_path, swarm_procs, sc, n_procs)
 
 
-def test_scheduled_faults_are_followed_from_the_states_not_the_digests(
+def test_scheduled_faults_followed_from_the_digests_equal_the_states_path(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
 ) -> None:
-    """With ``--on-host-failure stop`` a fault-free run is followed from the
-    hosts' digests; a run with scheduled faults never is (its hosts' digests
-    are computed against the pre-fault truth): from every state, exact."""
+    """A run with scheduled faults is followed from the hosts' digests (their
+    truth rows say the truth in force and whom it counts, per fault segment)
+    when recorded, or with ``--on-host-failure stop``; from every state
+    without a recorder to ask when a host dies. All three give the reference's
+    arrays and one and the same summary."""
     protocol, links, n_procs, timeline = CASES["kill-restart"]
     sc = write(
         tmp_path / "fs.toml", GRID, name="fs", protocol=protocol, links=links, duration=1.5,
         timeline=timeline,
     )
-    doc = check_case(tmp_path, swarm_procs, sc, n_procs, "--on-host-failure", "stop")
-    assert doc["collector"]["states"] > 0 and "digests" not in doc["collector"]
+    by_states = check_case(tmp_path, swarm_procs, sc, n_procs)
+    assert by_states["collector"]["states"] > 0 and "digests" not in by_states["collector"]
+    recorded = check_case(tmp_path, swarm_procs, sc, n_procs, "--force", "--record", str(tmp_path / "fs.mcap"))
+    sampled = check_case(tmp_path, swarm_procs, sc, n_procs, "--force", "--on-host-failure", "stop")
+    for doc in (recorded, sampled):
+        assert doc["collector"]["digests"] > 0 and "states" not in doc["collector"]
+        assert not doc["collector"]["dropped"]
+        assert doc["summary"] == by_states["summary"]
 
 
 def test_one_agent_per_host_with_faults_equals_the_reference(
