@@ -173,7 +173,8 @@ def test_scheduled_faults_followed_from_the_digests_equal_the_states_path(
     )
     by_states = check_case(tmp_path, swarm_procs, sc, n_procs)
     assert by_states["collector"]["states"] > 0 and "digests" not in by_states["collector"]
-    recorded = check_case(tmp_path, swarm_procs, sc, n_procs, "--force", "--record", str(tmp_path / "fs.mcap"))
+    mcap = str(tmp_path / "fs.mcap")
+    recorded = check_case(tmp_path, swarm_procs, sc, n_procs, "--force", "--record", mcap)
     sampled = check_case(tmp_path, swarm_procs, sc, n_procs, "--force", "--on-host-failure", "stop")
     for doc in (recorded, sampled):
         assert doc["collector"]["digests"] > 0 and "states" not in doc["collector"]

@@ -93,8 +93,15 @@ def test_a_killed_host_becomes_a_crash_and_kill_and_the_run_replays(
     kinds = [f["fault"].split(":")[1].split("=")[0] for f in doc["summary"]["faults"]]
     assert "crash" in kinds and kinds[-1] == "kill"
     assert sorted(doc["hosts"]) == ["h0", "h2"]
-    # Honest counts: the dead host's states up to its death are published, and all were assembled.
-    assert doc["published"] == doc["collector"]["states"] > sum(h["sent"] for h in doc["hosts"].values())
+    # Followed from the digests (the default: recorded, lockstep): the dead
+    # host's last rounds and the states its digests did not cover came from
+    # the recorder (recorder/heard), and the live hosts digested the rounds
+    # from its first crash round again under the new truth.
+    assert doc["collector"]["digests"] > 0 and "states" not in doc["collector"]
+    assert set(doc["collector"]["dropped"]) <= {"superseded", "duplicate"}, doc["collector"]["dropped"]
+    # Honest counts: the dead host published the states the recorder took from it.
+    live = sum(h["sent"] for h in doc["hosts"].values())
+    assert failure["published"] > 0 and doc["published"] == live + failure["published"]
     replay = tmp_path / "replay.npz"
     out = subprocess.run(
         [sys.executable, "-m", "dbmc_cli", "simulate", str(tmp_path / "death.toml"), "--replay-faults",
@@ -116,6 +123,7 @@ def test_a_killed_host_becomes_a_crash_and_kill_and_the_run_replays(
     assert [f["fault"] for f in shown["faults"]] == [f["fault"] for f in doc["summary"]["faults"]]
     assert [f["recovery"] for f in shown["faults"]] == [f["recovery"] for f in doc["summary"]["faults"]]
     assert shown["states"]["lost"] == 0 and shown["states"]["missing"] == 0
+    assert shown["states"]["recorded"] == doc["published"]
 
 
 def test_on_host_failure_stop_fails_with_a_partial_summary(
