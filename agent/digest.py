@@ -76,7 +76,7 @@ class Digester:
         under the current truth, or None if they are not all still kept."""
         with self._lock:
             end = self.next if to is None else min(to, self.next)
-            if k >= end or k < self.next - HISTORY:
+            if k >= end or k < max(0, self.next - HISTORY):
                 return None
             return self._digest(k, end)
 

@@ -208,6 +208,10 @@ def test_router_restarted_lockstep_resumes_and_equals_the_reference(
     assert p.returncode == 0, err
     doc = json.loads(stdout)
     assert any(n.startswith(f"router {ep} away") for n in doc["notes"]), doc["notes"]
+    # Followed from the digests; those lost with the router were asked for again, none given up.
+    col = doc["collector"]
+    assert col["digests"] > 0 and "states" not in col, col
+    assert set(col["dropped"]) <= {"duplicate"}, col
     sc = scenario.from_dict(tomllib.loads(scen.read_text()))
     prep = scenario.prepare(sc, scenario.build_graph(sc.graph))
     x = recorded_states(out, prep.topo.n, prep.rounds)

@@ -221,3 +221,48 @@ def test_digests_under_scheduled_faults_are_the_state_path_bit_for_bit() -> None
     assert np.array_equal(got.far_min[~np.isnan(ref.far_min)], ref.far_min[~np.isnan(ref.far_min)])
     assert np.array_equal(np.isnan(got.rec_x), np.isnan(ref.rec_x))
     assert summary(p, got) == summary(p, ref)
+
+
+def test_a_lost_digest_is_asked_for_again_and_nothing_is_lost() -> None:
+    """A digest lost on the way (a router outage): the later ones wait, the
+    collector names the rounds missing (``gaps``), the host digests them again
+    from the states it keeps (``Digester.since``), and the run is whole."""
+    p = prepared(100.0)
+    groups = split(p.topo, 2)
+    traj = trajectory(p)
+    truths = truth_messages(p, traj)
+    xs = every_round(p)
+    col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, trajectory(p), p.rounds, True)
+    diggers = []
+    for h, g in enumerate(groups):
+        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride)
+        diggers.append(Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}"))
+    lost = 0
+    for k in range(p.rounds + 1):
+        for h, g in enumerate(groups):
+            dg = diggers[h]
+            dg.add(k, xs[k, g])
+            if dg.pending == 10 or k == p.rounds:
+                msg = dg.take()
+                assert msg is not None
+                if h == 0 and msg.round == 30:
+                    lost += 1  # never arrives
+                else:
+                    col.add(keys.host("t", f"h{h}", "digest"), msg.encode())
+        for h, (first, to) in col.gaps().items():
+            again = diggers[int(h[1:])].since(first, to)
+            assert again is not None and (again.round, again.round + len(again.max_e)) == (first, to)
+            col.add(keys.host("t", h, "digests"), again.encode())
+    assert lost == 1 and col.done and not col.dropped and not col.gaps()
+    assert_bitwise(col.traj.result(), reference(p))
+    # Rounds not digested yet are not made up.
+    assert diggers[0].since(p.rounds + 1) is None and diggers[0].since(-1) is None
+
+
+def test_the_recorder_keeps_the_rounds_a_dead_hosts_digests_can_miss() -> None:
+    """``recorder/heard`` must hold what a dead host's digests did not cover:
+    the burst under way and the one lost with its link."""
+    from agent.host import DIGEST_ROUNDS
+    from recorder.record import HEARD
+
+    assert HEARD >= 2 * DIGEST_ROUNDS
