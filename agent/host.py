@@ -21,7 +21,10 @@
    host's digest (``agent.digest``), published on ``host/<H>/digest`` every
    ``DIGEST_ROUNDS`` rounds, ``DIGEST_S`` seconds, and at the last round:
    the orchestrator then follows the run from these, not from the states
-   (``orchestrator.collector`` says when).
+   (``orchestrator.collector`` says when). The queryable
+   ``host/<H>/digests`` answers lost digests again; a new digest truth on
+   ``ctrl/truth/<H>`` (a host's death) is taken at once and the rounds it
+   changes are digested again (``agent.digest``).
 4. At the end, on ``ctrl/stop``, SIGTERM/SIGINT, or when the orchestrator's
    liveliness token vanishes (for ``ORCHESTRATOR_GRACE_S`` while the router
    is there; a router that went away may come back within

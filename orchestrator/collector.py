@@ -1,27 +1,25 @@
-"""The run followed for the summary: from the hosts' digests, or, when the
-run can see faults, from every state.
+"""The run followed for the summary: from the hosts' digests, or from every state.
 
-The rule (also in the README, "Digests"): a digest's extremes are computed
-by its host against the truth it was given before the run, and its host
-cannot know what a fault does to the truth (a killed node leaves the graph,
-a crash or a cut changes who is counted). So:
+The rule (also in the README, "Digests"):
 
-- A run with no scheduled faults and ``--on-host-failure stop`` (a host's
-  death fails it) is followed from the digests (``DigestCollector``): every
-  host publishes, per burst of rounds, on ``host/<H>/digest``, per round the
-  largest and smallest error of its agents against the truth in force, and
-  its agents' states at the rounds ``dbmc.simulate.Trajectory`` records
-  (none when our recorder runs: they are read back from the recording).
-  Round k is complete once every host's digest covering k is in; its global
-  extremes are the max and min of the hosts' (exact: max and min combine).
-  The orchestrator takes no state: the recorder is the only process that
-  takes every state.
-- A run with scheduled faults, or one in which a host's death becomes
-  faults (``--on-host-failure continue``: the crash rounds are the last
-  states the router forwarded from each dead agent, which only a state
-  subscriber sees), is followed from every state on ``state/<node>``
-  (``StateCollector``) with the fault-aware ``Trajectory`` and the faults'
-  ``PublishPlan``; the hosts' digests are ignored.
+- ``DigestCollector``, the default: every host publishes, per burst of
+  rounds, on ``host/<H>/digest``, per round the largest and smallest error of
+  its agents against the truth in force (under faults the truth rows of
+  ``dbmc.digest``: who is counted, who is unreachable), and its agents'
+  states at the rounds ``dbmc.simulate.Trajectory`` records (none when our
+  recorder runs: they are read back from the recording). Round k is
+  complete once every host's digest covering k is in; its global extremes
+  are the max and min of the hosts' (exact: max and min combine). The
+  orchestrator takes no state: the recorder is the only process that takes
+  every state. A host's death (``rewind``, ``fill``, ``retire``): the
+  rounds from its first crash round on are taken again, from the live hosts'
+  digests under the new truth version and, for the dead host, from digests
+  the orchestrator makes of the recorder's states.
+- ``StateCollector``, when a host's death may become faults and there is no
+  recorder of ours to ask for the dead agents' last states (``--no-record``,
+  an external recorder), or the clock is realtime: every state on
+  ``state/<node>`` with the fault-aware ``Trajectory`` and the faults'
+  ``PublishPlan``; the hosts send no digests.
 
 Either way complete rounds go, in order, into the ``Trajectory``, so a
 swarm is checked by the same code as the reference simulator.
@@ -33,9 +31,11 @@ last published (sample and hold). Memory stays bounded: only rounds some
 node has reached and not every node has are pending.
 
 DigestCollector: a digest that does not parse, names another host than its
-key, has the wrong number of states, or does not follow on from that host's
-last one is dropped and counted by reason (a host sends reliably, in order:
-it cannot recover).
+key, a truth version never sent, rounds past the run, or the wrong samples
+is dropped and counted by reason; one that starts after the host's next
+round waits (at most ``AHEAD`` of them) while the missing rounds are asked
+for again (``gaps``); rounds a later truth version superseded, or already
+taken, are counted as ``superseded`` or ``duplicate``.
 """
 
 from __future__ import annotations

@@ -11,11 +11,16 @@
    and wait until every agent's token is up (or name the missing ones).
 4. Publish the truth of every source set and ``ctrl/start`` (t0); follow
    the run (``orchestrator.collector``: from the hosts' digests on
-   ``host/*/digest`` when the run can see no fault, so the recorder is the
-   only process that takes every state; else from every state) and announce
-   timeline events and scheduled faults (``event/<kind>``) as they take effect.
+   ``host/*/digest``, so the recorder is the only process that takes every
+   state; from every state when a host's death may become faults and no
+   recorder of ours can tell its agents' last rounds, or the clock is
+   realtime) and announce timeline events and scheduled faults
+   (``event/<kind>``) as they take effect. A digest missing while its host
+   is alive (lost with a router) is asked for again (``_refetch``).
    A host that dies meanwhile (``on_host_failure`` continue) becomes a crash
-   and a kill of its agents, announced at once (``_host_died``).
+   and a kill of its agents, announced at once (``_host_died``; on the
+   digest path its agents' last rounds and states come from the recorder's
+   ``recorder/heard`` and the live hosts get their new digest truth).
    Watch the recorder like a host (its process, its token): gone, the run
    fails naming it and the states lost, unless ``recorder_optional``;
    ``restart_recorder`` starts a new one on the continuation file

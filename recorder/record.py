@@ -11,6 +11,8 @@
    orchestrator starts the agents only then, so nothing is missed.
 4. Write every message as it arrives; every ``--period`` wall seconds, send the
    rounds that are complete (or waited ``--max-wait``) to rerun in one batch.
+   Answer ``recorder/heard`` (the orchestrator, when a host died) from the
+   last ``HEARD`` rounds of every agent, once what had arrived is taken in.
 5. Watch the orchestrator's token (``ctrl/orchestrator``): gone while the
    router is there, the run is over (reason ``orchestrator lost``); a router
    that went away and came back within ``--router-window`` is a gap, written
