@@ -53,7 +53,7 @@ from net import batch
 
 
 class StateCollector:
-    """Rounds from every state on ``state/*`` (a run that can see faults)."""
+    """Rounds from every state on ``state/*`` (no recorder of ours to ask when a host dies, or realtime)."""
 
     def __init__(
         self,
