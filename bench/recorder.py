@@ -173,7 +173,7 @@ def swarm_run(tmp: Path, rounds: int, record: bool) -> dict[str, Any]:
     recorder launch spawns (MCAP + .rrd) or none: the swarm's own pace."""
     out, rrd = tmp / "swarm.mcap", tmp / "swarm.rrd"
     cmd = [sys.executable, "-m", "dbmc_cli", "launch", "--duration", f"{rounds * 0.01:g}"]
-    cmd += ["--run-id", "swarm", "--no-progress", "--json"]
+    cmd += ["--run-id", "swarm", "--no-progress", "--json", "--force"]  # each repetition overwrites
     cmd += ["--record", str(out), "--rrd", str(rrd)] if record else ["--no-record"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=ENV)
     if r.returncode != 0:

@@ -200,6 +200,7 @@ class Swarm:
         self.fills: dict[str, tuple[int, np.ndarray]] = {}  # dead host -> (first round, states) filled in
         self.refetched = 0  # digests asked for again from their hosts
         self._asked: dict[str, float] = {}  # host -> when its digests were last asked for again
+        self.truth_sent: dict[str, tuple[net.Stamped, bytes]] = {}  # host -> its latest DigestTruth
         self.collector: StateCollector | DigestCollector
         if self.by_digest:
             self.collector = DigestCollector(
@@ -869,6 +870,7 @@ class Swarm:
             pub = net.Stamped(self.session.declare_publisher(key, **net.RELIABLE))
             pub.put(msg.encode())
             self._stack.callback(pub.undeclare)
+            self.truth_sent[h2] = (pub, msg.encode())
         first = col.host_next[h]
         end = max(last.values()) + 1
         heard = self.heard[h]
@@ -922,6 +924,9 @@ class Swarm:
             if h in self.failures or h in self.lost or now - self._asked.get(h, 0.0) < REFETCH_S:
                 continue
             self._asked[h] = now
+            if h in self.truth_sent:  # lost with a router, its digests stay superseded: again
+                pub, data = self.truth_sent[h]
+                pub.put(data)
             replies = [r.ok for r in self.session.get(keys.digests_selector(self.run_id, h, first, to),
                                                       timeout=REFETCH_S) if r.ok is not None]
             self.refetched += len(replies)
