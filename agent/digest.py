@@ -14,12 +14,12 @@ global extremes are those of one process holding every state.
 Rounds a realtime host skipped hold the state it last published, as the
 recorder and ``dbmc info`` fill them (``dbmc.rounds.RoundAssembler``).
 
-The host keeps its agents' states of the last ``HISTORY`` rounds, so that
+The host keeps its agents' states of the last ``history`` rounds, so that
 (a) a digest lost on the way (a router outage) can be asked for again
 (``since``), and (b) when a host's death changes the truth, the rounds from
 the change on are digested again under it (``retruth``). Lockstep bounds
 how far a host runs past a dead agent's last state: by its distance in the
-graph times (delay + 1) rounds, far below HISTORY on any graph that fits.
+graph times (delay + 1) rounds, far below that on any graph that fits.
 """
 
 from __future__ import annotations
@@ -33,8 +33,17 @@ from dbmc.errors import DbmcError
 from dbmc.messages import Digest, TruthSlice
 from dbmc.runconfig import HostConfig
 
-#: Rounds of states kept (see the module docstring).
+#: Rounds of states kept (see the module docstring): HISTORY, fewer for a
+#: host of many agents so that they take at most HISTORY_BYTES, never below
+#: MIN_HISTORY.
 HISTORY = 2048
+HISTORY_BYTES = 32 << 20
+MIN_HISTORY = 256
+
+
+def history(k_agents: int) -> int:
+    """Rounds of states a host of ``k_agents`` agents keeps."""
+    return max(MIN_HISTORY, min(HISTORY, HISTORY_BYTES // (8 * max(1, k_agents))))
 
 
 class Digester:
@@ -47,7 +56,8 @@ class Digester:
         self.version = 0
         self.next = 0  # the next round to add
         self._first = 0  # the first round of the burst
-        self._ring = np.full((HISTORY, len(cfg.ids)), np.nan)
+        self.history = history(len(cfg.ids))
+        self._ring = np.full((self.history, len(cfg.ids)), np.nan)
         self._lock = threading.Lock()
 
     @property
@@ -59,7 +69,7 @@ class Digester:
         """Round k's states of the agents (slice order)."""
         assert k == self.next, f"round {k} added out of order (expected {self.next})"
         with self._lock:
-            self._ring[k % HISTORY] = x
+            self._ring[k % self.history] = x
             self.next = k + 1
 
     def take(self) -> Digest | None:
@@ -76,7 +86,7 @@ class Digester:
         under the current truth, or None if they are not all still kept."""
         with self._lock:
             end = self.next if to is None else min(to, self.next)
-            if k >= end or k < max(0, self.next - HISTORY):
+            if k >= end or k < max(0, self.next - self.history):
                 return None
             return self._digest(k, end)
 
@@ -85,10 +95,10 @@ class Digester:
         ``version``; the next burst starts at k if this host is past it (the
         rounds from k are digested again). Call ``take()`` first."""
         with self._lock:
-            if k < self.next - HISTORY:
+            if k < self.next - self.history:
                 raise DbmcError(
                     f"host {self.host_id}: a host's death changed the truth from round {k}, but this "
-                    f"host keeps rounds from {self.next - HISTORY} only (agent.digest.HISTORY)"
+                    f"host keeps rounds from {self.next - self.history} only (agent.digest.history)"
                 )
             self.truths = Truths.of(truths, len(self.cfg.ids))
             self.version = version
@@ -96,5 +106,5 @@ class Digester:
 
     def _digest(self, a: int, b: int) -> Digest:
         cfg = self.cfg
-        xs = [self._ring[k % HISTORY] for k in range(a, b)]
+        xs = [self._ring[k % self.history] for k in range(a, b)]
         return digest(self.host_id, a, xs, self.truths, self.version, cfg.sample_every, cfg.rounds)

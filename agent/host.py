@@ -65,7 +65,7 @@ import zenoh
 
 import net
 from agent.agents import AgentSet
-from agent.digest import HISTORY, Digester
+from agent.digest import Digester
 from dbmc import faults, keys
 from dbmc.errors import DbmcError
 from dbmc.messages import Claim, DigestTruth, Event, HostSlice, HostStats, MessageError, Start, Stop
@@ -238,7 +238,7 @@ class Host:
             return
         if d is None:
             query.reply_err(f"host {self.host_id} keeps no digest of round {first} (digested up to "
-                            f"{self.digester.next - 1}, the last {HISTORY} rounds)")
+                            f"{self.digester.next - 1}, the last {self.digester.history} rounds)")
         else:
             query.reply(query.key_expr, d.encode())
 
