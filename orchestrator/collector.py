@@ -16,8 +16,9 @@ The rule (also in the README, "Digests"):
   digests under the new truth version and, for the dead host, from digests
   the orchestrator makes of the recorder's states.
 - ``StateCollector``, when a host's death may become faults and there is no
-  recorder of ours to ask for the dead agents' last states (``--no-record``,
-  an external recorder), or the clock is realtime: every state on
+  recorder of ours that stays to be asked for the dead agents' last states
+  (``--no-record``, an external recorder, ``--recorder-optional``,
+  ``--restart-recorder``), or the clock is realtime: every state on
   ``state/<node>`` with the fault-aware ``Trajectory`` and the faults'
   ``PublishPlan``; the hosts send no digests.
 

@@ -186,11 +186,11 @@ class Swarm:
             p.faults,
         )
         # The rule of orchestrator.collector: digests, unless a host's death
-        # becomes faults that only the states would show (no recorder of ours
-        # to ask for them, or a realtime run).
-        self.by_digest = opts.on_host_failure == "stop" or (
-            opts.record is not None and sc.run.clock == "lockstep"
-        )
+        # becomes faults that only the states would show: no recorder of ours
+        # that stays to be asked for them (none, or one the run may lose), or
+        # a realtime run.
+        steady = opts.record is not None and not (opts.recorder_optional or opts.restart_recorder)
+        self.by_digest = opts.on_host_failure == "stop" or (steady and sc.run.clock == "lockstep")
         # States of the recorded rounds from the digests only when no recording of ours has them.
         self.sampled = self.by_digest and opts.record is None
         # The digests' truth rows under faults (dbmc.digest); None: the truth messages'.
