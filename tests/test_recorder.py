@@ -759,3 +759,41 @@ def test_foxglove_client_receives_live_states(
         if bg is not None:
             bg.end()
         pub.close()
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_recorder_heard_gives_each_agents_last_round_count_and_recent_states(
+    tmp_path: Path, batched: bool
+) -> None:
+    """``recorder/heard`` (what the orchestrator asks when a host dies on the
+    digest path): per agent asked, its last round, the states taken, and its
+    states from the round asked among the last ``HEARD`` rounds, in order."""
+    from dbmc import keys
+    from dbmc.messages import decode_heard
+    from recorder.mcaplog import McapLog
+    from recorder.record import HEARD, Recorder
+    from recorder.stream import LiveView
+
+    p = prepared(n=12, duration=2.0, change=None)
+    feed = reference_feed(p, "hr")
+    live = LiveView(feed.describe, None, 0.1, 0.3)
+    rec = Recorder("hr", feed.describe, McapLog(tmp_path / "h.mcap", "hr"), live)
+    last = len(feed.x) - 1
+    assert last > HEARD
+    for k in range(len(feed.x)):
+        ids = feed.describe.ids
+        msgs = [(keys.state("hr", ids[i]), pl) for i, pl in feed.payloads(k) if k <= 150 or i != 3]  # 3 stops
+        if batched:
+            rec.on_samples([m for m, _ in msgs], [d for _, d in msgs], k, float(k))
+        else:
+            for key, data in msgs:
+                rec.on_sample(key, data, k, float(k))
+    heard = {h.index: h for h in decode_heard(rec.heard([3, 7], 0))}
+    assert heard[3].last == 150 and heard[3].count == 151
+    assert heard[7].last == last and heard[7].count == last + 1
+    assert heard[7].rounds == tuple(range(last - HEARD + 1, last + 1))  # the ring: the last HEARD rounds
+    assert heard[7].x == tuple(feed.x[last - HEARD + 1 :, 7].tolist())
+    assert heard[3].rounds == tuple(range(150 - HEARD + 1, 151))
+    some = decode_heard(rec.heard([7], last - 5))[0]
+    assert some.rounds == tuple(range(last - 5, last + 1)) and some.x == tuple(feed.x[last - 5 :, 7].tolist())
+    rec.log.finish(rec.counts("done"))
