@@ -158,6 +158,8 @@ def launch(args: argparse.Namespace, p: Prepared) -> tuple[Outcome, Path | None]
         restart_recorder=args.restart_recorder,
         router_window=net.ROUTER_WINDOW_S if args.router_window is None else args.router_window,
         on_host_failure=args.on_host_failure,
+        # dbmc launch's --out and --plot (python -m orchestrator has neither: its JSON needs no states).
+        states=getattr(args, "out", None) is not None or getattr(args, "plot", None) is not None,
     )
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:

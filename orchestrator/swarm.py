@@ -31,7 +31,8 @@
    state a host sent, a host that never sent its stats counted by what the
    collector saw of it), wait for the recorder.
 6. Followed from digests, the states of the recorded rounds
-   (``Result.rec_x``): from the recording our recorder wrote, read once it
+   (``Result.rec_x``), when wanted (``Options.states``: ``--out``,
+   ``--plot``): from the recording our recorder wrote, read once it
    has exited; without one (``--no-record``, an external recorder) the
    digests carried them.
 
@@ -132,6 +133,9 @@ class Options:
     router_window: float = net.ROUTER_WINDOW_S  # a --connect router may be away this long
     progress: Callable[[int, int], None] | None = None  # (rounds complete, rounds)
     on_host_failure: str = "continue"  # continue: a dead host's agents are killed; stop: the run fails
+    # The recorded rounds' states are wanted (--out, --plot): followed from
+    # digests with our recorder, read back from the recording after the run.
+    states: bool = True
 
 
 @dataclass
@@ -310,7 +314,10 @@ class Swarm:
                 reason, error = "failed", self._recorder_failure()
         if self.collector.done:
             result = self.traj.result()
-            if self.by_digest and not self.sampled:
+            if self.by_digest and not self.sampled and not self.opts.states:
+                # The summary needs x(0) only: the scenario's, which every agent published at round 0.
+                result = dataclasses.replace(result, x0=self.p.x0.copy())
+            elif self.by_digest and not self.sampled:
                 try:
                     result = self._states_from_recording(result)
                 except SwarmFailed as exc:
