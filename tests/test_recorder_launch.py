@@ -104,8 +104,18 @@ def test_launch_500_nodes_nothing_lost(tmp_path: Path) -> None:
         "--no-progress",
         "--procs",
         "2",
+        "--json",
     )
     assert r.returncode == 0, r.stderr
+    # The default run follows the digests; without --out the recording is not
+    # read back, and the summary is the reference's all the same.
+    doc = json.loads(r.stdout)
+    assert doc["collector"]["digests"] > 0 and "states" not in doc["collector"]
+    sc = scenario.from_dict({"run": {"duration": 0.3, "dt": 0.01}})
+    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    core = summary.summary(p, reference(p))
+    for key in ("checks", "settle_time", "final_max_abs_error", "segments", "e_max0"):
+        assert doc["summary"][key] == core[key], key
     s = json.loads(dbmc("info", str(out), "--json").stdout)
     st = s["states"]
     assert s["n"] == 500
