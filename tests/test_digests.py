@@ -266,3 +266,75 @@ def test_the_recorder_keeps_the_rounds_a_dead_hosts_digests_can_miss() -> None:
     from recorder.record import HEARD
 
     assert HEARD >= 2 * DIGEST_ROUNDS
+
+
+def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
+    """What the orchestrator does on the digest path when a host dies: the
+    live hosts' digests went past the dead agents' first crash round under
+    the old truth; ``rewind`` drops those rounds, the live hosts digest them
+    again under the new truth (``Digester.retruth``), the dead host's rounds
+    its digests missed come as a digest made from its states (``fill``), and
+    it counts nothing after (``retire``): the reference with those faults,
+    bit for bit, and the superseded digests counted."""
+    import dataclasses
+
+    from dbmc.digest import Truths, digest, slices, truth_rows
+    from dbmc.faults import Fault, FaultSchedule, crash_faults
+    from dbmc.simulate import event_round
+    from dbmc.summary import summary
+
+    p, groups = faulty(3)
+    p = dataclasses.replace(p, faults=FaultSchedule())  # the death alone
+    dt = p.scenario.run.dt
+    dead = groups[1]
+    last = {int(i): 40 + j % 2 for j, i in enumerate(dead)}  # two crash rounds: 41 and 42
+    kill_round = max(last.values()) + p.links.d_max + 2
+    specs = crash_faults(p.topo.ids, last, kill_round, dt)
+    new = [Fault(s, event_round(s.t, dt), np.array([p.topo.index[n] for n in s.nodes]), np.zeros(0, np.int64))
+           for s in specs]
+    died = dataclasses.replace(p, faults=FaultSchedule(tuple(new), p.faults.draw))
+    xs = states_with_faults(died)
+    before, after = truth_rows(p, p.faults), truth_rows(died, died.faults)
+    traj = Trajectory(p.topo, p.gain, dt, p.truth.sources, p.rounds, p.events, 100e6)
+    col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, False)
+    diggers = {}
+    for h, g in enumerate(groups):
+        sl = runconfig.host_slice(p, "t", g.tolist(), truth_messages(p, traj), 0, rows=slices(before, g))
+        diggers[f"h{h}"] = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
+
+    def run_to(h: str, k: int) -> None:
+        dg, g = diggers[h], groups[int(h[1:])]
+        while dg.next <= k:
+            dg.add(dg.next, xs[dg.next, g])
+            if dg.pending == 8:
+                col.add(keys.host("t", h, "digest"), dg.take().encode())  # type: ignore[union-attr]
+
+    run_to("h1", 33)  # its last digest: rounds up to 31
+    run_to("h0", 60)
+    run_to("h2", 55)  # ahead of the crash rounds, under the old truth
+    assert col.next == 32
+    c = min(last.values()) + 1
+    traj.add_faults(died.faults)  # as the orchestrator's _host_died
+    col.rewind(1, c)
+    for h in ("h0", "h2"):
+        dg, g = diggers[h], groups[int(h[1:])]
+        left = dg.take()
+        if left is not None:
+            col.add(keys.host("t", h, "digest"), left.encode())  # old version: superseded from c on
+        dg.retruth(1, c, slices(after, g))
+        col.add(keys.host("t", h, "digest"), dg.take().encode())  # type: ignore[union-attr]
+    first, end = col.host_next["h1"], max(last.values()) + 1
+    states = [np.where([r <= last[int(i)] for i in dead], xs[r, dead], np.nan) for r in range(first, end)]
+    col.fill(digest("h1", first, states, Truths.of(slices(after, dead), len(dead)), 1))
+    col.retire("h1", end)
+    run_to("h0", p.rounds)
+    run_to("h2", p.rounds)
+    for h in ("h0", "h2"):
+        rest = diggers[h].take()
+        if rest is not None:
+            col.add(keys.host("t", h, "digest"), rest.encode())
+    assert col.done and col.dropped["superseded"] >= 1 and set(col.dropped) == {"superseded"}
+    ref = reference(died)
+    got = dataclasses.replace(traj.result(), x0=p.x0)  # as the orchestrator's, without samples
+    assert np.array_equal(got.max_e, ref.max_e) and np.array_equal(got.min_e, ref.min_e)
+    assert summary(died, got) == summary(died, ref)
