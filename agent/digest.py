@@ -52,6 +52,7 @@ class Digester:
 
     def __init__(self, cfg: HostConfig, host_id: str) -> None:
         self.cfg, self.host_id = cfg, host_id
+        self._slices = cfg.truths
         self.truths = Truths.of(cfg.truths, len(cfg.ids))
         self.version = 0
         self.next = 0  # the next round to add
@@ -91,16 +92,18 @@ class Digester:
             return self._digest(k, end)
 
     def retruth(self, version: int, k: int, truths: tuple[TruthSlice, ...]) -> None:
-        """The truth changed from round k on (a host's death): take it as
-        ``version``; the next burst starts at k if this host is past it (the
-        rounds from k are digested again). Call ``take()`` first."""
+        """The truth changed from round k on (a host's death): ``truths`` from
+        round k on (the first at k) replace those from k, as ``version``; the
+        next burst starts at k if this host is past it (the rounds from k are
+        digested again). Call ``take()`` first."""
         with self._lock:
             if k < self.next - self.history:
                 raise DbmcError(
                     f"host {self.host_id}: a host's death changed the truth from round {k}, but this "
                     f"host keeps rounds from {self.next - self.history} only (agent.digest.history)"
                 )
-            self.truths = Truths.of(truths, len(self.cfg.ids))
+            self._slices = (*(t for t in self._slices if t.round < k), *truths)
+            self.truths = Truths.of(self._slices, len(self.cfg.ids))
             self.version = version
             self._first = min(self._first, k)
 

@@ -15,7 +15,7 @@ to a live source), and the smallest state of the unreachable ones
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -145,3 +145,9 @@ def digest(
         if sample_every and (k % sample_every == 0 or k == last_round):
             samples.append(Sample(k, tuple(x.tolist())))
     return Digest(host, first, tuple(hi), tuple(lo), tuple(samples), version, tuple(empty), tuple(far))
+
+
+def from_round(truths: Sequence[TruthSlice], k: int) -> tuple[TruthSlice, ...]:
+    """``truths`` from round k on: the one in force at k (as of k), then the later ones."""
+    j = max(i for i, t in enumerate(truths) if t.round <= k)
+    return (replace(truths[j], round=k), *truths[j + 1 :])

@@ -613,10 +613,10 @@ class TruthSlice:
         return TruthSlice(first, x_star, positions("skip"), positions("far"))
 
 
-def _truth_slices(v: Any, path: str, n_agents: int) -> tuple[TruthSlice, ...]:
+def _truth_slices(v: Any, path: str, n_agents: int, first: int = 0) -> tuple[TruthSlice, ...]:
     out = _list(v, path, TruthSlice.from_obj)
-    if not out or out[0].round != 0:
-        raise MessageError(path, "must start with the truth of round 0")
+    if not out or out[0].round != first:
+        raise MessageError(path, f"must start with the truth of round {first}")
     for i, t in enumerate(out):
         if len(t.x_star) != n_agents:
             where = _join(_join(path, i), "x_star")
@@ -954,11 +954,12 @@ class Digest:
 
 @dataclass(frozen=True)
 class DigestTruth:
-    """The orchestrator to one host (``host/<H>/truth``), when a host's death
-    changed the truth in force: the host's digest truths (``TruthSlice``, the
-    whole run) under version ``version``, different from round ``round`` on.
-    The host digests again, under it, every round from ``round`` it has
-    already digested (``agent.digest``)."""
+    """The orchestrator to one host (``ctrl/truth/<H>``), when a host's death
+    changed the truth in force from round ``round`` on: the host's digest
+    truths (``TruthSlice``) from that round on (the first at ``round``; the
+    earlier ones stand) under version ``version``. The host digests again,
+    under it, every round from ``round`` it has already digested
+    (``agent.digest``)."""
 
     host: str
     version: int
@@ -978,12 +979,9 @@ class DigestTruth:
     @staticmethod
     def decode(data: bytes, n_agents: int) -> DigestTruth:
         d = _fields(_load(data, "digest truth"), "", ("host", "version", "round", "truths"))
-        return DigestTruth(
-            _str(d["host"], "host"),
-            _int(d["version"], "version", 1),
-            _int(d["round"], "round", 0),
-            _truth_slices(d["truths"], "truths", n_agents),
-        )
+        first = _int(d["round"], "round", 0)
+        truths = _truth_slices(d["truths"], "truths", n_agents, first)
+        return DigestTruth(_str(d["host"], "host"), _int(d["version"], "version", 1), first, truths)
 
 
 @dataclass(frozen=True)

@@ -873,7 +873,8 @@ class Swarm:
             if h2 == h or h2 in self.failures:
                 continue
             key = keys.digest_truth(self.run_id, h2)
-            msg = DigestTruth(h2, self.digest_version, c, digest_mod.slices(rows, hp.agents))
+            mine = digest_mod.from_round(digest_mod.slices(rows, hp.agents), c)  # the rows before c stand
+            msg = DigestTruth(h2, self.digest_version, c, mine)
             pub = net.Stamped(self.session.declare_publisher(key, **net.RELIABLE))
             pub.put(msg.encode())
             self._stack.callback(pub.undeclare)

@@ -278,7 +278,7 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
     bit for bit, and the superseded digests counted."""
     import dataclasses
 
-    from dbmc.digest import Truths, digest, slices, truth_rows
+    from dbmc.digest import Truths, digest, from_round, slices, truth_rows
     from dbmc.faults import Fault, FaultSchedule, crash_faults
     from dbmc.simulate import event_round
     from dbmc.summary import summary
@@ -321,7 +321,7 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
         left = dg.take()
         if left is not None:
             col.add(keys.host("t", h, "digest"), left.encode())  # old version: superseded from c on
-        dg.retruth(1, c, slices(after, g))
+        dg.retruth(1, c, from_round(slices(after, g), c))
         col.add(keys.host("t", h, "digest"), dg.take().encode())  # type: ignore[union-attr]
     first, end = col.host_next["h1"], max(last.values()) + 1
     states = [np.where([r <= last[int(i)] for i in dead], xs[r, dead], np.nan) for r in range(first, end)]
