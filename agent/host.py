@@ -30,7 +30,10 @@
    host's digest (``agent.digest``), published on ``host/<H>/digest`` every
    ``DIGEST_ROUNDS`` rounds, ``DIGEST_S`` seconds, and at the last round:
    the orchestrator then follows the run from these, not from the states
-   (``orchestrator.collector`` says when).
+   (``orchestrator.collector`` says when). The queryable
+   ``host/<H>/digests`` answers lost digests again; a new digest truth on
+   ``ctrl/truth/<H>`` (a host's death) is taken at once and the rounds it
+   changes are digested again (``agent.digest``).
 4. At the end, on ``ctrl/stop``, SIGTERM/SIGINT, or when the orchestrator's
    liveliness token vanishes (for ``ORCHESTRATOR_GRACE_S`` while the router
    is there; a router that went away may come back within
@@ -77,6 +80,7 @@ from dbmc.errors import DbmcError
 from dbmc.messages import (
     REJOIN_LATER,
     Claim,
+    DigestTruth,
     Event,
     Held,
     HostSlice,
@@ -96,7 +100,9 @@ FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT = -7, -8, -9
 #: The orchestrator's token back, the recorder's up or gone.
 BACK, RECORDER_UP, RECORDER_DOWN = -10, -11, -12
 #: A query on host/<H>/hold waits in ``Host.holds``.
-HOLD = -13
+HOLD = -15
+#: The digests' truth after a host's death (``ctrl/truth/<H>``), the orchestrator's or a stranger's.
+DIGEST_TRUTH, FOREIGN_TRUTH = -13, -14
 
 #: The orchestrator's token gone this long while the router is there: the
 #: orchestrator is gone (its token and the router's may come back apart).
@@ -239,9 +245,36 @@ class Host:
         self.digest_pub = s.declare_publisher(keys.host(run, self.host_id, "digest"), **net.RELIABLE)
         held += [self.stats_pub, self.digest_pub]
         held.append(s.declare_queryable(keys.hold(run, self.host_id), self._on_hold))
+        if self.cfg.digests:
+            held += self._declare_digests()
         # Tokens last: once the orchestrator sees them, everything above is in place.
         held.extend(s.liveliness().declare_token(keys.alive(run, nid)) for nid in self.cfg.ids)
         return held
+
+    def _declare_digests(self) -> list[Any]:
+        """The digests' side channels: the orchestrator's new truth after a
+        host's death, and the queryable that answers lost digests again."""
+        s, run, h = self.session, self.run, self.host_id
+        return [
+            s.declare_subscriber(keys.digest_truth(run, h), self._on_ctrl(DIGEST_TRUTH, FOREIGN_TRUTH)),
+            s.declare_queryable(keys.host(run, h, "digests"), self._on_digests_query),
+        ]
+
+    def _on_digests_query(self, query: zenoh.Query) -> None:
+        """``host/<H>/digests?from=K[;to=L]``: rounds K .. L − 1 digested again
+        (``Digester.since``; thread-safe), or an error naming what is kept."""
+        try:
+            first = int(query.parameters.get("from") or "")
+            to = query.parameters.get("to")
+            d = self.digester.since(first, None if to is None else int(to))
+        except ValueError:
+            query.reply_err("give from=K (and to=L), rounds as integers")
+            return
+        if d is None:
+            query.reply_err(f"host {self.host_id} keeps no digest of round {first} (digested up to "
+                            f"{self.digester.next - 1}, the last {self.digester.history} rounds)")
+        else:
+            query.reply(query.key_expr, d.encode())
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         col = self.col_of.get(str(sample.key_expr), STRANGER)
@@ -329,13 +362,18 @@ class Host:
         self.router_back = None
 
     def _handle(self, code: int, data: bytes) -> None:
-        if code in (FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT):
+        if code in (FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT, FOREIGN_TRUTH):
             try:
-                {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: Event}[code].decode(data)
+                if code == FOREIGN_TRUTH:
+                    DigestTruth.decode(data, len(self.cfg.ids))
+                else:
+                    {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: Event}[code].decode(data)
             except MessageError:
                 self.malformed_ctrl += 1
                 return
             self.foreign_ctrl += 1
+        elif code == DIGEST_TRUTH:
+            self._retruth(data)
         elif code == START:
             try:
                 self.start = Start.decode(data)
@@ -426,6 +464,28 @@ class Host:
             if msg is not None:
                 self.digest_pub.put(msg.encode())
             self._digest_at = now
+
+    def _retruth(self, data: bytes) -> None:
+        """A host's death changed the digests' truth from a round on: the
+        burst so far goes out as it was, then every round from that one on
+        again under the new truth (``Digester.retruth``)."""
+        try:
+            dt = DigestTruth.decode(data, len(self.cfg.ids))
+        except MessageError:
+            self.malformed_ctrl += 1
+            return
+        if dt.host != self.host_id or dt.version <= self.digester.version:
+            return
+        dg = self.digester
+        before = dg.take()
+        if before is not None:
+            self.digest_pub.put(before.encode())
+        dg.retruth(dt.version, dt.round, dt.truths)
+        again = dg.take()
+        if again is not None:
+            self.digest_pub.put(again.encode())
+        self._digest_at = time.monotonic()
+
 
     def wait_restart(self, timeout: float) -> None:
         """Rejoining: pump until the orchestrator announced this host's restart."""
@@ -620,6 +680,7 @@ def run(args: argparse.Namespace) -> int:
         if rejoin is not None:
             host.rejoin_round = rejoin.round
             host.agents.begin_at(rejoin.round)  # before the subscribers: states arrive for round R on
+            host.digester = Digester(cfg, host.host_id, rejoin.round)  # its digests start at R too
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, host.on_signal)
         held = host.declare()

@@ -176,6 +176,8 @@ def launch(args: argparse.Namespace, p: Prepared) -> tuple[Outcome, Path | None]
         router_window=net.ROUTER_WINDOW_S if args.router_window is None else args.router_window,
         on_host_failure=args.on_host_failure,
         restart_hosts=args.restart_hosts,
+        # dbmc launch's --out and --plot (python -m orchestrator has neither: its JSON needs no states).
+        states=getattr(args, "out", None) is not None or getattr(args, "plot", None) is not None,
     )
     opts.band = args.band  # the trajectory measures the settle time into it as the rounds come
     previous = signal.signal(signal.SIGTERM, _interrupt)

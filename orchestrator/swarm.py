@@ -11,11 +11,16 @@
    and wait until every agent's token is up (or name the missing ones).
 4. Publish the truth of every source set and ``ctrl/start`` (t0); follow
    the run (``orchestrator.collector``: from the hosts' digests on
-   ``host/*/digest`` when the run can see no fault, so the recorder is the
-   only process that takes every state; else from every state) and announce
-   timeline events and scheduled faults (``event/<kind>``) as they take effect.
+   ``host/*/digest``, so the recorder is the only process that takes every
+   state; from every state when a host's death may become faults and no
+   recorder of ours can tell its agents' last rounds, or the clock is
+   realtime) and announce timeline events and scheduled faults
+   (``event/<kind>``) as they take effect. A digest missing while its host
+   is alive (lost with a router) is asked for again (``_refetch``).
    A host that dies meanwhile (``on_host_failure`` continue) becomes a crash
-   and a kill of its agents, announced at once (``_host_died``). Once the
+   and a kill of its agents, announced at once (``_host_died``; on the
+   digest path its agents' last rounds and states come from the recorder's
+   ``recorder/heard`` and the live hosts get their new digest truth). Once the
    kill took effect the host may rejoin (``_rejoin``): a new process for it
    (``dbmc agent --rejoin``, or one started here with ``restart_hosts``)
    asks on ``ctrl/rejoin``; every live host is held after its current round
@@ -37,7 +42,8 @@
    recorded than published fails the run naming the recorder, the counts
    and its cuts, unless ``recorder_optional`` (then noted).
 6. Followed from digests, the states of the recorded rounds
-   (``Result.rec_x``): from the recording our recorder wrote, read once it
+   (``Result.rec_x``), when wanted (``Options.states``: ``--out``,
+   ``--plot``): from the recording our recorder wrote, read once it
    has exited; without one (``--no-record``, an external recorder) the
    digests carried them.
 
@@ -64,13 +70,16 @@ import numpy as np
 import zenoh
 
 import net
+from dbmc import digest as digest_mod
 from dbmc import keys, runconfig
 from dbmc.errors import DbmcError
 from dbmc.faults import PublishPlan
 from dbmc.messages import (
     REJOIN_LATER,
     Claim,
+    DigestTruth,
     Event,
+    Heard,
     Held,
     HostStats,
     MessageError,
@@ -80,6 +89,7 @@ from dbmc.messages import (
     Stop,
     TimelineEntry,
     Truth,
+    decode_heard,
 )
 from dbmc.perturb import Perturbation
 from dbmc.scenario import Prepared
@@ -114,6 +124,9 @@ REALTIME_LEAD_S = 0.5
 #: A live host answers a rejoin's hold (``host/<H>/hold``) within this long
 #: (it answers between two steps, in milliseconds).
 HOLD_S = 5.0
+#: A live host's digest missing this long (or one missing before others that
+#: came) is asked for again from the host, at most this often per host.
+REFETCH_S = 1.0
 
 
 class SwarmFailed(Exception):
@@ -139,6 +152,9 @@ class Options:
     on_host_failure: str = "continue"  # continue: a dead host's agents are killed; stop: the run fails
     band: float | None = None  # a settle band the summary measures besides the default ones
     restart_hosts: bool = False  # a host we started that died is started again with --rejoin
+    # The recorded rounds' states are wanted (--out, --plot): followed from
+    # digests with our recorder, read back from the recording after the run.
+    states: bool = True
 
 
 @dataclass
@@ -195,10 +211,23 @@ class Swarm:
             p.x0,
             lag=p.links.d_max,
         )
-        # The rule of orchestrator.collector: digests only when the run can see no fault.
-        self.by_digest = not p.faults and opts.on_host_failure == "stop"
+        # The rule of orchestrator.collector: digests, unless a host's death
+        # becomes faults that only the states would show: no recorder of ours
+        # that stays to be asked for them (none, or one the run may lose), or
+        # a realtime run.
+        steady = opts.record is not None and not (opts.recorder_optional or opts.restart_recorder)
+        self.by_digest = opts.on_host_failure == "stop" or (steady and sc.run.clock == "lockstep")
         # States of the recorded rounds from the digests only when no recording of ours has them.
         self.sampled = self.by_digest and opts.record is None
+        # The digests' truth rows under faults (dbmc.digest); None: the truth messages'.
+        self.rows = digest_mod.truth_rows(p, p.faults) if self.by_digest and p.faults else None
+        self.digest_version = 0
+        self.heard: dict[str, dict[int, Heard]] = {}  # dead host -> what the recorder held of its agents
+        self.fills: dict[str, tuple[int, np.ndarray]] = {}  # dead host -> (first round, states) filled in
+        self.refetched = 0  # digests asked for again from their hosts
+        self._asked: dict[str, float] = {}  # host -> when its digests were last asked for again
+        self.truth_sent: dict[str, tuple[net.Stamped, bytes]] = {}  # host -> its latest DigestTruth
+        self.truth_pubs: dict[str, net.Stamped] = {}  # host -> the publisher of its DigestTruth
         self.collector: StateCollector | DigestCollector
         if self.by_digest:
             self.collector = DigestCollector(
@@ -327,7 +356,10 @@ class Swarm:
                 reason, error = "failed", self._recorder_failure()
         if self.collector.done:
             result = self.traj.result()
-            if self.by_digest and not self.sampled:
+            if self.by_digest and not self.sampled and not self.opts.states:
+                # The summary needs x(0) only: the scenario's, which every agent published at round 0.
+                result = dataclasses.replace(result, x0=self.p.x0.copy())
+            elif self.by_digest and not self.sampled:
                 try:
                     result = self._states_from_recording(result)
                 except SwarmFailed as exc:
@@ -340,7 +372,8 @@ class Swarm:
             reason,
             result,
             self.stats,
-            {**self.collector.counts(), "dropped": self._dropped()},
+            {**self.collector.counts(), **({"refetched": self.refetched} if self.by_digest else {}),
+             "dropped": self._dropped()},
             self.endpoint,
             time.monotonic() - t_begin,
             self.run_s,
@@ -388,7 +421,14 @@ class Swarm:
         self.truth_list, self.every = truths, every  # a rejoining host's slice is built later
         self.slices = {
             h: runconfig.host_slice(
-                p, run, [int(i) for i in hp.agents], truths, every, restarts, self.by_digest
+                p,
+                run,
+                [int(i) for i in hp.agents],
+                truths,
+                every,
+                restarts,
+                self.by_digest,
+                None if self.rows is None else digest_mod.slices(self.rows, hp.agents),
             ).encode()
             for h, hp in self.hosts.items()
         }
@@ -546,7 +586,7 @@ class Swarm:
         waiting for the GIL would hold up its routing for everyone."""
         col, sub, rounds = self.collector, self.feed, self.p.rounds
         last_check = 0.0
-        progressed = time.monotonic()
+        progressed = self._progressed = time.monotonic()
         self.following = True
         while not col.done:
             before = col.next
@@ -554,7 +594,7 @@ class Swarm:
                 time.sleep(POLL_S)
             now = time.monotonic()
             if col.next != before:
-                progressed = now
+                progressed = self._progressed = now
             if now - last_check > CHECK_S:
                 last_check = now
                 self._pump_ctrl(0)
@@ -563,6 +603,7 @@ class Swarm:
                 self._check_hosts(started=True)
                 self._check_rejoins(now)
                 self._restart_dead()
+                self._refetch(now)
                 self._check_stalled(now - progressed)
                 if self.opts.progress is not None:
                     self.opts.progress(col.next, rounds + 1)
@@ -848,9 +889,8 @@ class Swarm:
 
         self._drain()  # the last rounds the dead host's agents sent, as every receiver got them
         p, col, hp = self.p, self.collector, self.hosts[h]
-        assert isinstance(col, StateCollector)  # on_host_failure continue: followed from the states
         dt = p.scenario.run.dt
-        last = {int(i): int(col.last[i]) for i in hp.agents}
+        last = self._last_rounds(h)
         # A host with a link from a dead agent blocks at step L + delay + 1 at
         # the latest, whatever the timing: the kill comes after, so it reaches
         # every host that it concerns before that host gets there.
@@ -866,7 +906,10 @@ class Swarm:
             tuple(sorted([*self.schedule.faults, *new], key=lambda f: f.round)), self.schedule.draw
         )
         self.traj.add_faults(self.schedule)
-        col.set_plan(PublishPlan(self.schedule, p.topo.n, p.rounds))
+        if isinstance(col, StateCollector):
+            col.set_plan(PublishPlan(self.schedule, p.topo.n, p.rounds))
+        else:
+            self._digests_after_death(h, last)
         # The kill first: until the crash arrives too, a host still waits for
         # the dead agents, so it cannot step past the kill round without it.
         for f in sorted(new, key=lambda f: f.kind != "kill"):
@@ -880,7 +923,7 @@ class Swarm:
             "crash_rounds": sorted({f.round for f in new if f.kind == "crash"}),
             "kill_round": kill_round,
             "detect_s": detected - since,  # from its tokens' loss (or its exit) to the announcement
-            "published": int(col.seen[hp.agents].sum()),
+            "published": self._dead_published(h),
         }
 
     # -- a dead host rejoins ------------------------------------------------
@@ -935,9 +978,12 @@ class Swarm:
         schedule = FaultSchedule(
             tuple(sorted([*self.schedule.faults, fault], key=lambda f: f.round)), self.schedule.draw
         )
+        # On the digest path its digests' truth: the rows with its restart
+        # (the live hosts get theirs when it is announced, ``_digests_after_rejoin``).
+        rows = digest_mod.slices(digest_mod.truth_rows(p, schedule), hp.agents) if self.by_digest else None
         piece = runconfig.host_slice(
             dataclasses.replace(p, faults=schedule), self.run_id, [int(i) for i in hp.agents],
-            self.truth_list, self.every, None, self.by_digest,
+            self.truth_list, self.every, None, self.by_digest, rows,
         )
         query.reply(query.key_expr, Rejoin(r, piece).encode())
         self.rejoining[h] = {
@@ -1038,17 +1084,19 @@ class Swarm:
         from dbmc.faults import FaultSchedule
 
         p, col, fault = self.p, self.collector, rj["fault"]
-        assert isinstance(col, StateCollector)  # a host dies into faults only when followed from states
         del self.rejoining[h]
         self._dynamic.add(id(fault))
         self.schedule = FaultSchedule(
             tuple(sorted([*self.schedule.faults, fault], key=lambda f: f.round)), self.schedule.draw
         )
         self.traj.add_faults(self.schedule)
-        col.set_plan(PublishPlan(self.schedule, p.topo.n, p.rounds))
+        record = self.failures.pop(h)
+        if isinstance(col, StateCollector):
+            col.set_plan(PublishPlan(self.schedule, p.topo.n, p.rounds))
+        else:
+            self._digests_after_rejoin(h, fault.round)  # h is live again: it gets its truth too
         dt = p.scenario.run.dt
         self._put_event(Event(fault.round, fault.round * dt, "restart", {"fault": fault.spec.to_entry()}))
-        record = self.failures.pop(h)
         self.dead_published[h] = int(record["published"])
         hp = self.hosts[h]
         by = "--restart-hosts" if h in self.respawned else "dbmc agent --rejoin"
@@ -1079,6 +1127,150 @@ class Swarm:
             cmd = ["agent", "--connect", self.endpoint, "--run", self.run_id, "--host", h, "--rejoin"]
             hp.proc, hp.stderr = self._spawn(cmd + self._window(), f"{h}-rejoin")
 
+    def _last_rounds(self, h: str) -> dict[int, int]:
+        """Per agent of dead host h (node index), the last round the router
+        forwarded from it: the StateCollector's, or on the digest path the
+        recorder's (``recorder/heard``), at least what h's digests covered."""
+        col, agents = self.collector, self.hosts[h].agents
+        if isinstance(col, StateCollector):
+            return {int(i): int(col.last[i]) for i in agents}
+        covered = col.host_next[h] - 1
+        heard = self._ask_heard(h, max(0, covered))
+        self.heard[h] = heard
+        return {int(i): max(covered, heard[int(i)].last) for i in agents}
+
+    def _ask_heard(self, h: str, first: int) -> dict[int, Heard]:
+        """What the recorder holds of dead host h's agents, states from round
+        ``first``: asked until two answers DRAIN_S apart agree (what the
+        router still held for the recorder is in by then)."""
+        agents = [int(i) for i in self.hosts[h].agents]
+        selector = keys.heard_selector(self.run_id, agents, first)
+        before: dict[int, Heard] | None = None
+        deadline = time.monotonic() + 10 * GRACE_S
+        problem = "no answer"
+        while time.monotonic() < deadline:
+            got: dict[int, Heard] | None = None
+            for reply in self.session.get(selector, timeout=GRACE_S):
+                if reply.ok is None:
+                    problem = reply.err.payload.to_string()
+                    continue
+                try:
+                    got = {x.index: x for x in decode_heard(reply.ok.payload.to_bytes())}
+                except MessageError as exc:
+                    problem = str(exc)
+            if got is not None and set(got) == set(agents):
+                if before is not None and all(got[i].last == before[i].last for i in agents):
+                    return got
+                before = got
+            time.sleep(DRAIN_S)
+        raise SwarmFailed(
+            f"agent host {h} died and the recorder did not say which rounds it took from its agents "
+            f"({selector}: {problem}); the crash rounds are unknown; run with --on-host-failure stop"
+        )
+
+    def _digests_after_death(self, h: str, last: dict[int, int]) -> None:
+        """The digest path after host h died: the truth changes from its
+        agents' first crash round c on, so every live host gets its new truth
+        (``ctrl/truth/<H>``) and digests the rounds from c again; h's rounds
+        its digests did not cover are digested here from the recorder's states
+        (``fill``); from its last crash round on, h counts nothing."""
+        col = self.collector
+        assert isinstance(col, DigestCollector)
+        p = self.p
+        c = min(last.values()) + 1
+        self.digest_version += 1
+        rows = digest_mod.truth_rows(p, self.schedule)
+        col.rewind(self.digest_version, c)
+        self._send_truths(c, rows, skip=h)
+        first = col.host_next[h]
+        end = max(last.values()) + 1
+        heard = self.heard[h]
+        agents = self.hosts[h].agents
+        xs = np.full((max(0, end - first), len(agents)), np.nan)
+        for j, i in enumerate(agents.tolist()):
+            got = dict(zip(heard[i].rounds, heard[i].x, strict=True))
+            held = got.get(first - 1, np.nan)
+            for r in range(first, min(end, last[i] + 1)):
+                held = got.get(r, held)  # a round it did not publish (frozen) holds its state
+                xs[r - first, j] = held
+        self.fills[h] = (first, xs)
+        for dead, (k0, done) in self.fills.items():
+            if dead in col.retired and col.retired[dead] > c:  # an earlier death's fill, under the new truth
+                self._fill(dead, k0, done, rows)
+        self._fill(h, first, xs, rows)
+        col.retire(h, end)
+
+    def _send_truths(self, c: int, rows: list[digest_mod.Row], skip: str | None = None) -> None:
+        """Every live host but ``skip`` gets its digests' truth from round c
+        on (``ctrl/truth/<H>``, version ``digest_version``): it digests the
+        rounds from c again under it."""
+        for h2, hp in self.hosts.items():
+            if h2 == skip or h2 in self.failures:
+                continue
+            key = keys.digest_truth(self.run_id, h2)
+            mine = digest_mod.from_round(digest_mod.slices(rows, hp.agents), c)  # the rows before c stand
+            msg = DigestTruth(h2, self.digest_version, c, mine)
+            pub = self.truth_pubs.get(h2)
+            if pub is None:
+                pub = self.truth_pubs[h2] = net.Stamped(self.session.declare_publisher(key, **net.RELIABLE))
+                self._stack.callback(pub.undeclare)
+            pub.put(msg.encode())
+            self.truth_sent[h2] = (pub, msg.encode())
+
+    def _digests_after_rejoin(self, h: str, r: int) -> None:
+        """The digest path after host h's agents restart at round r (held
+        hosts are at r - 1 at most, so round r is not assembled): the truth
+        changes from r on, so h counts again from r and every live host, h
+        included, gets its new truth from r (``_send_truths``)."""
+        col = self.collector
+        assert isinstance(col, DigestCollector)
+        self.digest_version += 1
+        col.unretire(h, self.digest_version, r)
+        self._send_truths(r, digest_mod.truth_rows(self.p, self.schedule))
+
+    def _fill(self, h: str, first: int, xs: np.ndarray, rows: list[digest_mod.Row]) -> None:
+        """Host h's states of rounds first .. as a digest into the collector,
+        from the round it is to start at."""
+        col = self.collector
+        assert isinstance(col, DigestCollector)
+        k = col.host_next[h]
+        if k >= first + len(xs):
+            return
+        tr = digest_mod.Truths.of(digest_mod.slices(rows, self.hosts[h].agents), len(self.hosts[h].agents))
+        every = self.traj.stride if self.sampled else 0
+        col.fill(digest_mod.digest(h, k, list(xs[k - first :]), tr, col.version, every, self.p.rounds))
+
+    def _dead_published(self, h: str) -> int:
+        """States dead host h published: those the orchestrator saw, or on
+        the digest path those the recorder took from it."""
+        col = self.collector
+        if isinstance(col, StateCollector):
+            return int(col.seen[self.hosts[h].agents].sum())
+        return sum(x.count for x in self.heard[h].values())
+
+    def _refetch(self, now: float) -> None:
+        """Digests lost on the way (a router outage): a host whose next digest
+        is missing before others that came, or late REFETCH_S while it is
+        alive, is asked for those rounds again (``host/<H>/digests``)."""
+        col = self.collector
+        if not isinstance(col, DigestCollector) or self.router_lost is not None:
+            return
+        wanted = dict(col.gaps())
+        if now - self._progressed > REFETCH_S:
+            for h in col.late():
+                wanted.setdefault(h, (col.host_next[h], None))  # type: ignore[arg-type]
+        for h, (first, to) in wanted.items():
+            if h in self.failures or h in self.lost or now - self._asked.get(h, 0.0) < REFETCH_S:
+                continue
+            self._asked[h] = now
+            if h in self.truth_sent:  # lost with a router, its digests stay superseded: again
+                pub, data = self.truth_sent[h]
+                pub.put(data)
+            replies = [r.ok for r in self.session.get(keys.digests_selector(self.run_id, h, first, to),
+                                                      timeout=REFETCH_S) if r.ok is not None]
+            self.refetched += len(replies)
+            self._take(replies)
+
     def _published(self) -> int:
         """States the hosts sent: their stats, and for a dead host what the
         orchestrator saw from it up to its death; a host that rejoined adds
@@ -1087,10 +1279,13 @@ class Swarm:
         sent += sum(n for h, n in self.dead_published.items() if h in self.stats)
         col = self.collector
         if not isinstance(col, StateCollector):
-            # Followed from digests: a dead host published at least the rounds
-            # its digests covered (the recorder raises this to what it holds).
+            # Followed from digests: a dead host published what the recorder
+            # took from it; one not handled as dead at least the rounds its
+            # digests covered (the recorder raises this to what it holds).
             return sent + sum(
-                col.host_next[h] * len(hp.agents) for h, hp in self.hosts.items() if h not in self.stats
+                self._dead_published(h) if h in self.heard else col.host_next[h] * len(hp.agents)
+                for h, hp in self.hosts.items()
+                if h not in self.stats
             )
         seen = col.seen
         return sent + sum(int(seen[hp.agents].sum()) for h, hp in self.hosts.items() if h not in self.stats)
@@ -1152,12 +1347,19 @@ class Swarm:
         assert path is not None
         fix = "run with --no-record to take them from the hosts' digests"
         try:
-            rec, stats = info.trajectory(reader.read(path), self.p)
+            # The faults a host's death added are the run's too.
+            rec, stats = info.trajectory(reader.read(path), dataclasses.replace(self.p, faults=self.schedule))
         except DbmcError as exc:
             raise SwarmFailed(f"the run's states cannot be read from {path} ({exc}); {fix}") from None
-        published = sum(int(s["sent"]) for s in self.stats.values())
-        held = (result.rounds + 1) * self.p.topo.n - int(stats["missing"])
-        complete = len(self.stats) == len(self.hosts) and held == published
+        published = self._published()  # rejoined hosts' dead incarnations included
+        n, rounds = self.p.topo.n, result.rounds
+        if self.schedule:  # killed and frozen nodes publish nothing (info.trajectory's "missing" says so too)
+            plan = PublishPlan(self.schedule, n, rounds)
+            expected = sum(plan.count(k) for k in range(rounds + 1))
+        else:
+            expected = (rounds + 1) * n
+        held = expected - int(stats["missing"])
+        complete = all(h in self.stats or h in self.failures for h in self.hosts) and held == published
         if rec is None or rec.rounds != result.rounds or not complete:
             raise SwarmFailed(
                 f"the recording {path} holds {held} distinct state(s) of the {published} the hosts "

@@ -88,7 +88,7 @@ def report(proc: subprocess.Popen[bytes]) -> tuple[int, dict[str, Any], str]:
     return code, doc, err
 
 
-def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by: str, info: bool) -> None:
+def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by: str) -> None:
     """h1 died once and rejoined; the recording replays to the swarm's
     arrays (and exit code); the counts add up over both incarnations."""
     (failure,) = doc["host_failures"]
@@ -101,8 +101,11 @@ def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by:
     # The new incarnation sent its agents' states from the restart round on.
     assert doc["hosts"]["h1"]["sent"] == (rounds - rj["round"] + 1) * k
     live = sum(h["sent"] for h in doc["hosts"].values())
-    assert doc["published"] == live + failure["published"] == doc["collector"]["states"]
-    assert doc["collector"]["dropped"] == {}
+    assert doc["published"] == live + failure["published"]
+    # Followed from digests (the default with our recorder): none lost or rejected; the
+    # digests of h1's new incarnation made before its new truth came are superseded, no more.
+    assert "digests" in doc["collector"] and "states" not in doc["collector"]
+    assert set(doc["collector"]["dropped"]) <= {"superseded"}
     npz, mcap, replay = tmp_path / "swarm.npz", tmp_path / "run.mcap", tmp_path / "replay.npz"
     sim = subprocess.run(
         [sys.executable, "-m", "dbmc_cli", "simulate", str(sc), "--replay-faults", str(mcap), "--out",
@@ -110,14 +113,15 @@ def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by:
         capture_output=True, text=True, timeout=120,
     )
     assert sim.returncode == code, sim.stderr  # the same theorem checks pass and fail
+    # Every check passes, the V± ones over the delay window of the restart's segment too.
+    failed = [c["name"] for c in doc["summary"]["checks"] if c["passed"] is False]
+    assert code == 0 and not failed, failed
     got, want = np.load(npz), np.load(replay)
     for name in ("rec_x", "max_e", "min_e"):
         a, b = got[name], want[name]
         assert np.array_equal(np.isnan(a), np.isnan(b)), name
         assert np.nanmax(np.abs(a - b)) <= 1e-12, name
     assert not np.isnan(got["rec_x"][-1]).any()  # every agent is back
-    if not info:
-        return
     shown = subprocess.run(
         [sys.executable, "-m", "dbmc_cli", "info", str(mcap), "--json"], capture_output=True, text=True,
         timeout=120,
@@ -135,7 +139,7 @@ def test_restart_hosts_brings_a_killed_host_back_and_the_run_replays(
                          "--record", str(tmp_path / "run.mcap"))
     kill_h1(proc)
     code, doc, _ = report(proc)
-    check_rejoined(tmp_path, sc, code, doc, "--restart-hosts", info=True)
+    check_rejoined(tmp_path, sc, code, doc, "--restart-hosts")
 
 
 def test_a_host_started_with_rejoin_brings_a_killed_host_back_and_the_run_replays(
@@ -148,7 +152,7 @@ def test_a_host_started_with_rejoin_brings_a_killed_host_back_and_the_run_replay
     status, err = rejoin(swarm_procs, endpoint, "h1")
     assert status == 0, err
     code, doc, _ = report(proc)
-    check_rejoined(tmp_path, sc, code, doc, "dbmc agent --rejoin", info=False)
+    check_rejoined(tmp_path, sc, code, doc, "dbmc agent --rejoin")
 
 
 def test_a_rejoin_of_a_live_or_unknown_host_is_refused_in_one_line(
