@@ -202,7 +202,7 @@ def test_digests_under_scheduled_faults_are_the_state_path_bit_for_bit() -> None
     xs = states_with_faults(p)
     rows = truth_rows(p, p.faults)
     traj = Trajectory(p.topo, p.gain, p.scenario.run.dt, p.truth.sources, p.rounds, p.events, 100e6,
-                      None, p.faults)
+                      None, p.faults, lag=p.links.d_max)
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, True)
     truths = truth_messages(p, traj)
     for h, g in enumerate(groups):
@@ -216,9 +216,10 @@ def test_digests_under_scheduled_faults_are_the_state_path_bit_for_bit() -> None
     ref = reference(p)
     got = col.traj.result()
     assert np.array_equal(got.max_e, ref.max_e) and np.array_equal(got.min_e, ref.min_e)
-    assert ref.far_min is not None and got.far_min is not None
-    assert np.array_equal(np.isnan(got.far_min), np.isnan(ref.far_min))
-    assert np.array_equal(got.far_min[~np.isnan(ref.far_min)], ref.far_min[~np.isnan(ref.far_min)])
+    # The unreachable nodes' smallest state at each segment's ends (the growth), NaN where none.
+    far = [[(f.far_start, f.far_end) for f in r.figures] for r in (got, ref)]
+    assert any(not np.isnan(a) for a, _ in far[1]), "a segment with unreachable nodes"
+    assert np.array_equal(np.array(far[0]), np.array(far[1]), equal_nan=True)
     assert np.array_equal(np.isnan(got.rec_x), np.isnan(ref.rec_x))
     assert summary(p, got) == summary(p, ref)
 
@@ -295,7 +296,9 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
     died = dataclasses.replace(p, faults=FaultSchedule(tuple(new), p.faults.draw))
     xs = states_with_faults(died)
     before, after = truth_rows(p, p.faults), truth_rows(died, died.faults)
-    traj = Trajectory(p.topo, p.gain, dt, p.truth.sources, p.rounds, p.events, 100e6)
+    # As the orchestrator makes it: x(0) for the scale (no states read back), the delay window.
+    traj = Trajectory(p.topo, p.gain, dt, p.truth.sources, p.rounds, p.events, 100e6, x0=p.x0,
+                      lag=p.links.d_max)
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, False)
     diggers = {}
     for h, g in enumerate(groups):
