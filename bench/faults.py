@@ -124,7 +124,7 @@ def print_rejoin(r: dict[str, object]) -> None:
         rec = f["recovery"]
         print(f"  segment {f['fault']}: recovery {'not reached' if rec is None else f'{rec:.2f} s'}")
     print(f"  published {doc['published']}, recorded {states['recorded']}, lost {states['lost']}, "
-          f"collector {doc['collector']}")
+          f"collector {doc['collector']}; checks {s['checks_passed']} passed, {s['checks_failed']} failed")
 
 
 def main() -> None:
