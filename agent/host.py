@@ -67,6 +67,7 @@ import resource
 import signal
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -436,17 +437,19 @@ class Host:
 
     # -- the loop -----------------------------------------------------------
     def wait_start(self, timeout: float) -> Start:
+        self._wait(lambda: self.start is not None, timeout, f"ctrl/start on {keys.ctrl(self.run, 'start')}")
+        assert self.start is not None
+        return self.start
+
+    def _wait(self, done: Callable[[], bool], timeout: float, what: str) -> None:
+        """Pump until ``done()``; after ``timeout`` an error naming ``what`` did not come."""
         deadline = time.monotonic() + timeout
-        while self.start is None:
+        while not done():
             left = deadline - time.monotonic()
             if left <= 0:
-                raise DbmcError(
-                    f"host {self.host_id}: no ctrl/start on {keys.ctrl(self.run, 'start')} "
-                    f"within {timeout:g} s"
-                )
+                raise DbmcError(f"host {self.host_id}: no {what} within {timeout:g} s")
             self.pump(min(left, 1.0))
         self.cpu_start = time.process_time()
-        return self.start
 
     def digest(self, k_from: int, held: np.ndarray | None) -> None:
         """Rounds k_from .. agents.k into the digest (those before agents.k
@@ -486,19 +489,11 @@ class Host:
             self.digest_pub.put(again.encode())
         self._digest_at = time.monotonic()
 
-
     def wait_restart(self, timeout: float) -> None:
         """Rejoining: pump until the orchestrator announced this host's restart."""
-        deadline = time.monotonic() + timeout
-        while not self.restarted:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise DbmcError(
-                    f"host {self.host_id}: no event/restart of its agents at round {self.rejoin_round} on "
-                    f"{keys.event(self.run, 'restart')} within {timeout:g} s"
-                )
-            self.pump(min(left, 1.0))
-        self.cpu_start = time.process_time()
+        key = keys.event(self.run, "restart")
+        what = f"event/restart of its agents at round {self.rejoin_round} on {key}"
+        self._wait(lambda: self.restarted, timeout, what)
 
     def run_lockstep(self, begun: bool = False) -> None:
         """Step to the last round; ``begun``: the agents already entered
