@@ -396,9 +396,11 @@ class Host:
                 self.malformed_ctrl += 1
                 return
             if spec is not None:
-                self.agents.announce(spec, ev.round)
+                new = self.agents.announce(spec, ev.round)
                 if spec.kind == "restart":
-                    self.held = False
+                    # A rejoin's restart releases the hold; a scheduled one announced
+                    # as it took effect (known already) does not.
+                    self.held = self.held and not new
                     self.restarted |= ev.round == self.rejoin_round
         elif code == HOLD:
             self._answer_holds()
