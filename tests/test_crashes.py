@@ -125,18 +125,26 @@ def listen() -> str:
     return f"tcp/127.0.0.1:{net.free_port()}"
 
 
+def recorder_killed_run(
+    tmp: Path, procs: list, opened: list, run: str, duration: float, *extra: str
+) -> tuple[int, bytes, str, Path]:
+    """A realtime run whose recorder is SIGKILLed at round 100: (exit code,
+    stdout, stderr, recording)."""
+    ep, out = listen(), tmp / f"{run}.mcap"
+    p = launch(procs, str(write(tmp, "realtime", duration)), "--run-id", run, "--listen", ep,
+               "--record", str(out), "--rrd", str(tmp / f"{run}.rrd"), *extra)
+    watch(opened, ep, run).wait(100)
+    (rec,) = children(p, "recorder")
+    rec.send_signal(signal.SIGKILL)
+    stdout, err = p.communicate(timeout=120)
+    return p.returncode, stdout, err.decode(), out
+
+
 def test_recorder_killed_fails_the_run_naming_it(
     tmp_path: Path, swarm_procs: list, rounds_of: list
 ) -> None:
-    ep, out = listen(), tmp_path / "r.mcap"
-    p = launch(swarm_procs, str(write(tmp_path, "realtime", 5.0)), "--run-id", "rkill", "--listen", ep,
-               "--record", str(out), "--rrd", str(tmp_path / "r.rrd"))
-    watch(rounds_of, ep, "rkill").wait(100)
-    (rec,) = children(p, "recorder")
-    rec.send_signal(signal.SIGKILL)
-    _, err = p.communicate(timeout=120)
-    assert p.returncode == 1, err
-    text = err.decode()
+    code, _, text, out = recorder_killed_run(tmp_path, swarm_procs, rounds_of, "rkill", 5.0)
+    assert code == 1, text
     m = re.search(r"recorder \(\S+\) was killed by SIGKILL during the run.*?; (\d+) of the (\d+) st", text)
     assert m, text
     missing, published = int(m[1]), int(m[2])
@@ -147,23 +155,19 @@ def test_recorder_killed_fails_the_run_naming_it(
 def test_restart_recorder_writes_a_continuation_read_as_one(
     tmp_path: Path, swarm_procs: list, rounds_of: list
 ) -> None:
-    ep, out = listen(), tmp_path / "r.mcap"
-    p = launch(swarm_procs, str(write(tmp_path, "realtime", 5.0)), "--run-id", "rrest", "--listen", ep,
-               "--record", str(out), "--rrd", str(tmp_path / "r.rrd"), "--restart-recorder", "--json")
-    watch(rounds_of, ep, "rrest").wait(100)
-    (rec,) = children(p, "recorder")
-    rec.send_signal(signal.SIGKILL)
-    stdout, err = p.communicate(timeout=120)
-    assert p.returncode == 0, err
+    code, stdout, err, out = recorder_killed_run(
+        tmp_path, swarm_procs, rounds_of, "rrest", 5.0, "--restart-recorder", "--json"
+    )
+    assert code == 0, err
     doc = json.loads(stdout)
-    assert doc["recordings"] == [str(out), str(tmp_path / "r.1.mcap")]
+    assert doc["recordings"] == [str(out), str(tmp_path / "rrest.1.mcap")]
     assert any("restarted on" in n for n in doc["notes"])
     s = info(out)
     st = s["states"]
     assert s["recording"]["parts"] == doc["recordings"] and s["recording"]["finished"]
     sent = sum(h["sent"] for h in doc["hosts"].values())
     assert st["published"] == doc["published"] == sent > 0  # every state sent, the stop message's count
-    part1 = info(tmp_path / "r.1.mcap")["states"]["recorded"]
+    part1 = info(tmp_path / "rrest.1.mcap")["states"]["recorded"]
     assert st["recorded"] > part1 > 0  # the set holds both files' states
     assert st["lost"] == st["published"] - st["recorded"] >= 0
 
@@ -295,14 +299,10 @@ def test_router_restarted_realtime_goes_on_and_counts_the_gap(
 
 
 def test_recorder_optional_the_run_goes_on(tmp_path: Path, swarm_procs: list, rounds_of: list) -> None:
-    ep, out = listen(), tmp_path / "v.mcap"
-    p = launch(swarm_procs, str(write(tmp_path, "realtime", 4.0)), "--run-id", "ropt", "--listen", ep,
-               "--record", str(out), "--rrd", str(tmp_path / "v.rrd"), "--recorder-optional", "--json")
-    watch(rounds_of, ep, "ropt").wait(100)
-    (rec,) = children(p, "recorder")
-    rec.send_signal(signal.SIGKILL)
-    stdout, err = p.communicate(timeout=120)
-    assert p.returncode == 0, err
+    code, stdout, err, _ = recorder_killed_run(
+        tmp_path, swarm_procs, rounds_of, "ropt", 4.0, "--recorder-optional", "--json"
+    )
+    assert code == 0, err
     doc = json.loads(stdout)
     assert doc["summary"]["rounds"] == 400
     noted = [n for n in doc["notes"] if "was killed by SIGKILL" in n and "--recorder-optional" in n]
