@@ -366,6 +366,12 @@ class Recorder:
         self.ring_r = np.full((self.n, HEARD), -1, dtype=np.int64)  # per node, round of slot k % HEARD
         self.ring_x = np.zeros((self.n, HEARD))
 
+    def _hear(self, nodes: np.ndarray | int, r: np.ndarray | int, x: np.ndarray | float) -> None:
+        """States accepted (one, or a burst's): counted and kept in the ring ``heard`` answers from."""
+        np.add.at(self.taken, nodes, 1)
+        self.ring_r[nodes, r % HEARD] = r
+        self.ring_x[nodes, r % HEARD] = x
+
     def heard(self, agents: list[int], first: int) -> bytes:
         """The answer to ``recorder/heard``: per agent (node index) its last
         round, how many states were taken, and those of rounds >= ``first``
@@ -464,9 +470,7 @@ class Recorder:
         np.maximum.at(self.last, nodes, r)
         self.newest = max(self.newest, int(r.max()))
         x = rec["x"]
-        np.add.at(self.taken, nodes, 1)
-        self.ring_r[nodes, r % HEARD] = r
-        self.ring_x[nodes, r % HEARD] = x
+        self._hear(nodes, r, x)
         e = self.live.truths.errors(r, nodes, x)
         self.log.states(keys_, self.ids, nodes, recv_ns, r, rec["t"], x, rec["epoch"], e)
         self._state_time(recv_ns)
@@ -491,9 +495,7 @@ class Recorder:
             self.relinked_at = None  # the newest round is known again
         self.last[i] = s.round
         self.newest = max(self.newest, s.round)
-        self.taken[i] += 1
-        self.ring_r[i, s.round % HEARD] = s.round
-        self.ring_x[i, s.round % HEARD] = s.x
+        self._hear(i, s.round, s.x)
         ts = self.live.truths.at(s.round)
         e = None if ts is None else s.x - ts.values[i]
         self.log.state(key, self.ids[i], i, recv_ns, s.round, s.t, s.x, s.epoch, e)
