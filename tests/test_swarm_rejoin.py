@@ -34,6 +34,9 @@ LONG = SCENARIO.replace("duration = 25.0", "duration = 60.0").replace('"death"',
 #: ``dbmc agent`` imports every subcommand (seconds on a loaded machine), so
 #: the rejoin that must come in time is started as ``python -m agent``, the
 #: same program; the refusals go through ``dbmc agent``.
+#: Without a recorder the swarm runs about twice as fast, and a loaded machine
+#: can take 7 s and more to start the new process: twice the rounds.
+LONGER = LONG.replace("duration = 60.0", "duration = 120.0")
 AGENT = [sys.executable, "-m", "agent"]
 DBMC_AGENT = [sys.executable, "-m", "dbmc_cli", "agent"]
 
@@ -176,10 +179,11 @@ def test_a_secure_run_lets_a_killed_host_rejoin(
     made = subprocess.run([*DBMC_AGENT[:-1], "certs", str(certs), "--hosts", "h0,h1,h2"], capture_output=True,
                           timeout=60)
     assert made.returncode == 0, made.stderr
-    proc, _, _ = launch(tmp_path, swarm_procs, LONG, "--restart-hosts", "--no-record", secure=certs)
+    proc, _, _ = launch(tmp_path, swarm_procs, LONGER, "--restart-hosts", "--no-record", secure=certs)
     kill_h1(proc)
     _, doc, _ = report(proc)
     (failure,) = doc["host_failures"]
+    assert "rejoin" in failure, doc["notes"]  # e.g. the run ended before the new process was up
     rj = failure["rejoin"]
     assert rj["by"] == "--restart-hosts" and doc["hosts"]["h1"]["rounds"] == doc["summary"]["rounds"]
     assert doc["published"] == sum(h["sent"] for h in doc["hosts"].values()) + failure["published"]
