@@ -1,4 +1,4 @@
-"""What a receiver holds under the realtime clock (DESIGN.md "Time").
+"""What a receiver holds under the realtime clock (docs/swarm.md "Clocks").
 
 Lockstep uses ``dbmc.links.DelayLine`` as is: a host steps only once every
 round it reads has arrived. Under the realtime clock a host ticks on its own

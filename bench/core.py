@@ -1,4 +1,4 @@
-"""Reference simulator and truth benchmarks (issue: the DBMC core).
+"""Reference simulator and truth benchmarks.
 
 Per-step cost of the reference simulator against the bare floor, one
 ``np.minimum.reduceat`` pass over the same edge array, measured side by side

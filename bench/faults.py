@@ -1,4 +1,4 @@
-"""Fault benchmark (issue 10): how long a dead agent host takes to become a
+"""Fault benchmark: how long a dead agent host takes to become a
 kill event, on the paper's 500-node swarm.
 
 A 3-host lockstep ``dbmc launch`` of the built-in 500-node PPT scenario;
@@ -6,9 +6,9 @@ once round 200 is published, host h1 is SIGKILLed, and the time from the
 signal to the ``event/kill`` announcement (seen by a subscriber on the same
 router) is the detection latency: liveliness loss or process exit, the
 drain of the states still in the router, the announcement. Median of
-``REPEAT`` runs; the README bounds it by 2 s.
+``REPEAT`` runs; docs/faults.md bounds it by 2 s.
 
-Then one rejoin (``rejoin``, the closing figure of issue 10): the same
+Then one rejoin (``rejoin``, the rejoin figure of docs/faults.md): the same
 swarm on 2 hosts with ``--restart-hosts`` and a recording, h1 SIGKILLed at
 round ``KILL_AT``; the orchestrator starts it again with ``--rejoin``. The
 figures: the restart round and the time from the death to the restart's

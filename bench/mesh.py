@@ -1,4 +1,4 @@
-"""Mesh benchmark (issue 14): the 500-node lockstep swarm through one router
+"""Mesh benchmark: the 500-node lockstep swarm through one router
 vs through the three-router line, in the same run.
 
 Both arrangements use the same three network namespaces (``tests.netns``):

@@ -1,4 +1,4 @@
-"""Router-restart benchmark (issue 10): how long the 500-node lockstep swarm
+"""Router-restart benchmark: how long the 500-node lockstep swarm
 stands still when its router is killed and restarted at once.
 
 One ``dbmc launch`` (the paper's graph, two hosts, ``--connect`` to a

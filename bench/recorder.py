@@ -1,4 +1,4 @@
-"""Recorder benchmark (issue 12), on the paper's 500-node graph, interleaved
+"""Recorder benchmark, on the paper's 500-node graph, interleaved
 repetitions, medians; ``python -m bench recorder --json`` prints one JSON object.
 
 - ``floor_mcap_msgs``: the bare ``mcap`` (pure-Python) writer writing the
@@ -17,7 +17,7 @@ repetitions, medians; ``python -m bench recorder --json`` prints one JSON object
 - ``lost`` (target 0) over every recorded run, ``lag_p99_s`` (the rerun
   stream's, target < 0.5), ``mcap_bytes_per_state`` of the swarm's recording;
 - ``info_s``: wall seconds of ``dbmc info`` on the swarm's recording (the
-  target, < 3 s, is for the demo's 3-million-state file; README).
+  target, < 3 s, is for the demo's 3-million-state file; docs/benchmarks.md).
 
 ``python -m bench.recorder subscriber ENDPOINT RUN COUNT`` is the ceiling's
 subscriber process (prints its JSON line).

@@ -1,4 +1,4 @@
-"""Scale measurements for the README's "Scale" section (issue 14):
+"""Scale measurements for docs/scale.md:
 ``python -m bench scale [N ...]`` (default 500, 2,000, 8,000, 32,000).
 
 Each size is the paper's PPT experiment at the paper's density (an RGG of

@@ -1,4 +1,4 @@
-"""Swarm benchmark (issue 3), all in one run through one embedded Zenoh router.
+"""Swarm benchmark, all in one run through one embedded Zenoh router.
 
 - ceiling: one publisher process (500 publishers, one per key, 40-byte
   messages, reliable + blocking like the agents) and one subscriber process

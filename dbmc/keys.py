@@ -1,4 +1,4 @@
-"""Zenoh key expressions of a run, defined once (DESIGN.md).
+"""Zenoh key expressions of a run, defined once (docs/keys.md).
 
     dbmc/<run>/state/<node>        an agent's state (``dbmc.wire``)
     dbmc/<run>/ctrl/config         orchestrator's queryable: the run description,

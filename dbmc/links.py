@@ -2,7 +2,7 @@
 loss probability, seeded; and the delay line that turns a sender's state
 history into what the receiver holds at each step.
 
-Lockstep semantics (DESIGN.md "Time"): the message of sender j's round r
+Lockstep semantics (docs/scenarios.md "Semantics"): the message of sender j's round r
 reaches receiver i at round r + d(r), d(r) = delay + U{0..jitter} drawn per
 (link, r); it is lost with probability ``loss``, drawn per (link, r). At step
 k the receiver holds the newest message that has arrived by round k; a lost

@@ -1,4 +1,4 @@
-"""The reference simulator: lockstep semantics of DESIGN.md over all nodes.
+"""The reference simulator: lockstep semantics of docs/scenarios.md over all nodes.
 
 Round k is sim time k·Δ. Step k computes round k+1 from what every receiver
 holds at step k (``dbmc.links.DelayLine``), the weights w(t_k) and Φ(t_k, Δ),
