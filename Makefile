@@ -9,7 +9,7 @@ OUT    ?= out
 # CI is set, and the install step switches its analytics off for good.
 export CI ?= true
 
-.PHONY: demo test lint bench install browser clean
+.PHONY: demo test lint bench docs install browser clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -57,5 +57,15 @@ browser:
 bench: $(STAMP)
 	$(BIN)/python -m bench
 
+# The reference site (docs/, mkdocs.yml) into site/. --strict: a broken link or
+# anchor, or a docstring the API page cannot render, fails the build.
+DOCS_STAMP := $(VENV)/.docs-installed
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/pip install --quiet -e '.[docs]'
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	$(BIN)/mkdocs build --strict -d site
+
 clean:
-	rm -rf $(OUT) .pytest_cache .ruff_cache
+	rm -rf $(OUT) site .pytest_cache .ruff_cache
