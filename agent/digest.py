@@ -6,7 +6,7 @@ reports, for its agents only (``dbmc.digest.aggregate``), the largest and
 smallest error x - x* against the truth in force (x* of its own agents, from
 its slice: under faults the rows of ``dbmc.digest.truth_rows``, which also
 say which agents are counted and which are unreachable), and at the rounds
-``dbmc.simulate.Trajectory`` records (every ``sample_every``-th and the last;
+``dbmc.trajectory.Trajectory`` records (every ``sample_every``-th and the last;
 none with 0, when the orchestrator reads them from the recording) its
 agents' states. Max and min combine exactly, so the orchestrator's
 global extremes are those of one process holding every state.

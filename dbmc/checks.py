@@ -14,17 +14,15 @@ example no overestimates, or the run ends before the bound applies).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dbmc.gains import PPT, PT, Gain, Nominal
+from dbmc.result import Result, Segment
+from dbmc.segstats import SegmentFigures
+from dbmc.timeline import event_round
+from dbmc.topology import Topology
 from dbmc.truth import distances
-
-if TYPE_CHECKING:  # dbmc.simulate imports this module to know what to watch
-    from dbmc.segstats import SegmentFigures
-    from dbmc.simulate import Result, Segment
-    from dbmc.topology import Topology
 
 #: Slack for float rounding, relative to the error scale of the run.
 RTOL = 1e-9
@@ -105,15 +103,10 @@ def watches(
         return [], []
     if isinstance(gain, PPT):
         d = seg.truth.diameter
-        return [ppt_bound(d, gain.delta, max_e0) + RTOL * scale], [_from_round((d - 1) * gain.Ts, dt)]
+        return [ppt_bound(d, gain.delta, max_e0) + RTOL * scale], [event_round((d - 1) * gain.Ts, dt)]
     if isinstance(gain, PT):
-        return [], [_from_round(gain.Tbar, dt)]
+        return [], [event_round(gain.Tbar, dt)]
     return [], []
-
-
-def _from_round(t: float, dt: float) -> int:
-    """The first round at or after sim time t."""
-    return int(np.ceil(t / dt - 1e-9))
 
 
 def _monotone(name: str, rise: float, tol: float, window: int) -> Check:
@@ -196,7 +189,7 @@ def _ppt_check(res: Result, seg: Segment, fig: SegmentFigures, over: bool, tol: 
         return Check(name, None, bound=bound, detail="weights perturbed")
     if t_b > t_end:
         return Check(name, None, bound=bound, detail=f"{_ends(res, t_end)} before (D-1)Ts = {t_b:g}")
-    worst = fig.max_from[_from_round(t_b, res.dt)]
+    worst = fig.max_from[event_round(t_b, res.dt)]
     reached = fig.settle(bound + tol, res.dt)
     return Check(
         name,
@@ -215,7 +208,7 @@ def _pt_check(res: Result, seg: Segment, fig: SegmentFigures, t_end: float) -> C
         return Check(name, None, bound=PT_ATOL, detail=f"{_ends(res, t_end)} before Tbar = {g.Tbar:g}")
     if seg.perturbed:
         return Check(name, None, bound=PT_ATOL, detail="weights perturbed")
-    worst = fig.max_from[_from_round(g.Tbar, res.dt)]
+    worst = fig.max_from[event_round(g.Tbar, res.dt)]
     return Check(name, worst <= PT_ATOL, worst, PT_ATOL, f"max |e| from t = {g.Tbar:g} on")
 
 

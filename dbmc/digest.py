@@ -4,48 +4,48 @@ the truth they are taken against, free of any transport.
 A host digests its agents (``agent.digest``); the orchestrator digests the
 rounds a dead host's digests did not cover from the recorder's states
 (``orchestrator.collector``). Both go through ``aggregate``, and the truth
-rows come from ``truth_rows``, which steps a ``dbmc.simulate.Trajectory``
-through the run: so the combined aggregates are the trajectory's own error
-metrics bit for bit (max and min combine exactly), faults included: per
-round the truth in force and the nodes it counts (the live ones with a path
-to a live source), and the smallest state of the unreachable ones
-(``far_min``).
+rows come from ``truth_rows``, which enters the run's segments
+(``dbmc.segments.Segmenter``) round after round as ``dbmc.trajectory.Trajectory``
+does: so the combined aggregates are the trajectory's own error metrics bit
+for bit (max and min combine exactly), faults included: per round the truth
+in force and the nodes it counts (the live ones with a path to a live
+source), and the smallest state of the unreachable ones (``far_min``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dbmc.faults import FaultSchedule
 from dbmc.messages import Digest, Sample, TruthSlice
 
+if TYPE_CHECKING:  # annotations only: agent hosts import this module without networkx
+    from dbmc.scenario import Prepared
+
 #: A truth row over all nodes: from round, x*, counted (None: all), far (None: none).
 Row = tuple[int, np.ndarray, np.ndarray | None, np.ndarray | None]
 
 
-def truth_rows(p: Any, schedule: FaultSchedule) -> list[Row]:
+def truth_rows(p: Prepared, schedule: FaultSchedule) -> list[Row]:
     """Every change of the truth in force, the counted nodes or the unreachable
-    ones over the run ``p`` (a ``dbmc.scenario.Prepared``) under ``schedule``
-    (its faults, or more: those a host's death added), as the trajectory
-    enters round after round. O(rounds) steps, a truth per fault round."""
-    from dbmc.simulate import Trajectory  # here: agent hosts import this module without networkx
+    ones over the run ``p`` under ``schedule`` (its faults, or more: those a
+    host's death added), as the segments are entered round after round.
+    O(rounds) steps, a truth per fault round."""
+    from dbmc.segments import Segmenter  # here: agent hosts import this module without scipy
 
-    sc = p.scenario
-    traj = Trajectory(p.topo, p.gain, sc.run.dt, p.truth.sources, p.rounds, p.events, 1.0, None, schedule)
+    seg = Segmenter(p.topo, p.truth.sources, p.rounds, p.events, schedule)
     rows: list[Row] = []
-    seen: tuple[int, int, int] | None = None
+    held = None  # the last row's truth, counted and far: held, so that ``is`` tells a new one
     for k in range(p.rounds + 1):
-        tr = traj.enter(k)
-        c, far = traj.counted, traj.far
-        now = (id(tr), id(c), id(far))
-        if now != seen:
+        seg.enter(k)
+        tr, c, far = seg.truth, seg.counted, seg.far
+        if held is None or tr is not held[0] or c is not held[1] or far is not held[2]:
             rows.append((k, tr.x_star, c, far))
-            seen = now
-        traj.add_extremes(k, 0.0, 0.0)
+            held = (tr, c, far)
     return rows
 
 

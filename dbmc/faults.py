@@ -67,6 +67,7 @@ import numpy as np
 
 from dbmc import counter_rng
 from dbmc.errors import DbmcError
+from dbmc.timeline import event_round
 
 if TYPE_CHECKING:
     from dbmc.topology import Topology
@@ -450,8 +451,6 @@ def compile_schedule(
 ) -> FaultSchedule:
     """Resolve ids and links, lay the faults out in rounds (stable in time
     order), and check the status sequence; errors name the fault."""
-    from dbmc.simulate import event_round  # here: dbmc.simulate imports this module
-
     out = []
     dead: set[int] = set()
     frozen: set[int] = set()
@@ -731,7 +730,7 @@ def live_truth(topo: Topology, sources: Sequence[str], state: FaultState) -> Tru
     the current weight factors, from the sources that are not killed; killed
     nodes get x* = NaN, nodes without a path to a live source x* = inf.
     ``state`` must own every slot."""
-    from dbmc import truth as truth_mod
+    from dbmc import truth as truth_mod  # here: agent hosts import this module without scipy
 
     assert len(state.slots) == topo.n_slots, "the live truth needs the state of every slot"
     gone = state.dead | state.crashed  # a crashed node is out of the live graph

@@ -4,7 +4,10 @@ A scenario is data (TOML): graph, protocol, sources, initial states, link
 model, perturbation, timeline and run settings. ``from_dict`` validates it:
 unknown keys and out-of-range values are errors that name the key. Every key
 can be overridden as ``section.key=value`` (see ``override``). The README
-documents every key; ``SCHEMA`` below is the one place they are declared.
+documents every key; the dataclasses below are the one place they are
+declared. ``check_graph_size`` and ``check_run_size`` refuse a scenario too
+large for the machine (from the estimates of ``dbmc.sizes``); ``prepare``
+lays a valid one out for a runner.
 """
 
 from __future__ import annotations
@@ -18,11 +21,13 @@ from typing import Any
 import networkx as nx
 import numpy as np
 
-from dbmc import faults, gains, graphs
+from dbmc import faults, gains, graphs, sizes
+from dbmc import truth as truth_mod
 from dbmc.errors import DbmcError
 from dbmc.links import LinkOverride, Links, build_links
 from dbmc.perturb import KINDS as PERTURBATION_KINDS
 from dbmc.perturb import PerturbationSpec
+from dbmc.timeline import TimelineEvent, event_round, n_rounds
 from dbmc.topology import Topology, compile_graph
 from dbmc.truth import Truth
 
@@ -426,7 +431,7 @@ class Prepared:
     gain: gains.Gain
     x0: np.ndarray
     links: Links
-    events: tuple[Any, ...]  # dbmc.simulate.Event
+    events: tuple[TimelineEvent, ...]
     rounds: int
     faults: faults.FaultSchedule = field(default_factory=faults.FaultSchedule)
 
@@ -434,15 +439,12 @@ class Prepared:
 def prepare(sc: Scenario, g: nx.Graph) -> Prepared:
     """Compile, compute the truth, draw x(0) and the links, lay the timeline
     out in rounds (perturbation on from round 0 when the scenario has one)."""
-    from dbmc import truth as truth_mod
-    from dbmc.simulate import Event, event_round, n_rounds
-
     sources = graphs.check_sources(g, sc.sources)
     timeline = sorted(zip(sc.timeline, event_sources(sc, g), strict=True), key=lambda pair: pair[0].t)
     topo = compile_graph(g)
     tr = truth_mod.compute(topo, sources)
     dt = sc.run.dt
-    events = [Event(0, None, True)] if sc.perturbation.active else []
+    events = [TimelineEvent(0, None, True)] if sc.perturbation.active else []
     for e, srcs in timeline:
         if e.fault is not None:
             continue
@@ -451,7 +453,7 @@ def prepare(sc: Scenario, g: nx.Graph) -> Prepared:
                 f"scenario timeline event at t = {e.t} switches the perturbation on, but "
                 f"perturbation.kind = 'none'; set perturbation.kind to sinusoid or piecewise"
             )
-        events.append(Event(event_round(e.t, dt), srcs, e.perturbation))
+        events.append(TimelineEvent(event_round(e.t, dt), srcs, e.perturbation))
     return Prepared(
         sc,
         g,
@@ -469,3 +471,33 @@ def prepare(sc: Scenario, g: nx.Graph) -> Prepared:
             faults.RestartDraw(sc.seed, sc.initial.a, sc.initial.low, sc.initial.high),
         ),
     )
+
+
+def check_graph_size(sc: Scenario, limit: float) -> None:
+    """Refuse a generated graph (rgg, line, grid) too large for ``limit``
+    bytes before building it; graph files are checked by ``check_run_size``."""
+    g = sc.graph
+    if g.kind == "file":
+        return
+    nodes, edges = sizes.graph_size(g.kind, g.n, g.rows, g.cols, g.width, g.height, g.radius)
+    keys = {"rgg": "graph.n (or graph.radius)", "line": "graph.n", "grid": "graph.rows / graph.cols"}[g.kind]
+    items = sizes.graph_items(nodes, edges, f"the {g.kind} graph", keys)
+    sizes.check(items, limit, f"graph.kind = {g.kind!r}")
+
+
+def check_run_size(sc: Scenario, nodes: int, edges: int, limit: float, procs: int | None) -> None:
+    """Refuse a run of this scenario on a graph of this size when it would
+    need more than ``limit`` bytes (``procs``: the swarm's host count, None
+    for the reference simulator)."""
+    r, lk = sc.run, sc.links
+    rounds = sizes.rounds_of(r.duration, r.dt)
+    d_max = float(lk.delay + lk.jitter)
+    for ov in lk.overrides:
+        if isinstance(ov, dict):
+            extra = [ov.get(k, 0) for k in ("delay", "jitter")]
+            if all(isinstance(v, int | float) and not isinstance(v, bool) for v in extra):
+                d_max = max(d_max, float(sum(extra)))
+    items = sizes.graph_items(nodes, edges, "the graph", "the graph's size")
+    items += sizes.run_items(nodes, edges, rounds, r.record_budget_mb * 1e6, d_max, procs, sizes.SERIES)
+    sizes.check(items, limit)
+    sizes.check_stepping(rounds, nodes, edges)

@@ -1,6 +1,6 @@
 """What the summary and the theorem checks need of one segment of a run,
 folded in chunk by chunk of rounds, in memory that does not grow with the
-segment's length (``dbmc.simulate.Trajectory`` feeds it).
+segment's length (``dbmc.trajectory.Trajectory`` feeds it).
 
 Per segment: the first round's error extremes, the last round's max |e|,
 the largest rise of V+ and V− over the largest of the ``lag + 1`` rounds

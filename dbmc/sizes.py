@@ -2,29 +2,26 @@
 allocated, so a mistyped size is refused at once with the estimate and the
 key to change, instead of a MemoryError traceback or a machine swapping.
 
-Two checks: ``check_graph`` before the graph is built (generated graphs:
-nodes and edges follow from the graph keys) and ``check_run`` once its size
-is known (any graph, also a file): the recorded states and error series
+A scenario is checked twice (``dbmc.scenario.check_graph_size`` and
+``check_run_size``, from these estimates): before the graph is built
+(generated graphs: nodes and edges follow from the graph keys) and once its
+size is known (any graph, also a file): the recorded states and error series
 (within ``run.record_budget_mb``: the reference simulator keeps nothing per
 round beyond it; a swarm's collector and recorder still do), the delay line,
 the swarm's hosts; and the rounds' stepping time, since a run of 10¹⁴
-rounds fits in memory now but would never end. The per-item costs are measured on CPython 3.11 with
-networkx 3 and rounded up: ``dbmc simulate`` on a 10⁶-node line peaked at
-1.85 GB resident (1,850 B a node with its edge), the bench's 200,000-node
-RGG (1.25 million edges) at 951 MB. They are estimates for refusing the
-impossible, not a promise that a run fits.
+rounds fits in memory now but would never end. The per-item costs are
+measured on CPython 3.11 with networkx 3 and rounded up: ``dbmc simulate``
+on a 10⁶-node line peaked at 1.85 GB resident (1,850 B a node with its
+edge), the bench's 200,000-node RGG (1.25 million edges) at 951 MB. They
+are estimates for refusing the impossible, not a promise that a run fits.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 from dbmc.errors import DbmcError
-
-if TYPE_CHECKING:  # sizes is imported by scenario's users, scenario never imports sizes
-    from dbmc.scenario import Scenario
 
 #: networkx graph with attributes, per node and per edge, plus the builder's temporaries.
 NX_NODE = 1000
@@ -163,11 +160,11 @@ def human(b: float) -> str:
 
 #: Bytes per point of the error series a run keeps (``max_e``, ``min_e``)
 #: and derives when it is written (times, V+, V−, max |e|): per round in a
-#: swarm's collector and recorder; per point in ``dbmc.simulate``, one per
+#: swarm's collector and recorder; per point in ``dbmc.trajectory``, one per
 #: round while they fit in the budget.
 SERIES = 56
 #: Points the reference simulator's series may keep whatever the budget
-#: (``dbmc.simulate.SERIES_MIN_POINTS``), and what its figures take: the
+#: (``dbmc.trajectory.SERIES_MIN_POINTS``), and what its figures take: the
 #: buffered rounds (3 × 4,096 × 8 B), the steady tail's ring
 #: (``dbmc.segstats.TAIL_RING`` × 8 B, with its index while read) and a few
 #: numbers per segment.
@@ -190,35 +187,6 @@ def rounds_of(duration: float, dt: float) -> float:
             f"run.duration / run.dt = {duration} / {dt} is not a finite number of rounds; raise run.dt"
         )
     return r
-
-
-def check_scenario_graph(sc: Scenario, limit: float) -> None:
-    """Refuse a generated graph (rgg, line, grid) too large for ``limit``
-    bytes before building it; graph files are checked by ``check_scenario_run``."""
-    g = sc.graph
-    if g.kind == "file":
-        return
-    nodes, edges = graph_size(g.kind, g.n, g.rows, g.cols, g.width, g.height, g.radius)
-    keys = {"rgg": "graph.n (or graph.radius)", "line": "graph.n", "grid": "graph.rows / graph.cols"}[g.kind]
-    check(graph_items(nodes, edges, f"the {g.kind} graph", keys), limit, f"graph.kind = {g.kind!r}")
-
-
-def check_scenario_run(sc: Scenario, nodes: int, edges: int, limit: float, procs: int | None) -> None:
-    """Refuse a run of this scenario on a graph of this size when it would
-    need more than ``limit`` bytes (``procs``: the swarm's host count, None
-    for the reference simulator)."""
-    r, lk = sc.run, sc.links
-    rounds = rounds_of(r.duration, r.dt)
-    d_max = float(lk.delay + lk.jitter)
-    for ov in lk.overrides:
-        if isinstance(ov, dict):
-            extra = [ov.get(k, 0) for k in ("delay", "jitter")]
-            if all(isinstance(v, int | float) and not isinstance(v, bool) for v in extra):
-                d_max = max(d_max, float(sum(extra)))
-    items = graph_items(nodes, edges, "the graph", "the graph's size")
-    items += run_items(nodes, edges, rounds, r.record_budget_mb * 1e6, d_max, procs, SERIES)
-    check(items, limit)
-    check_stepping(rounds, nodes, edges)
 
 
 def check_stepping(rounds: float, nodes: int, edges: float) -> None:

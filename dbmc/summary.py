@@ -11,15 +11,15 @@ from typing import Any
 
 from dbmc import checks
 from dbmc.gains import PPT, PT
+from dbmc.result import Result, Segment
 from dbmc.scenario import Prepared
 from dbmc.segstats import SegmentFigures
-from dbmc.simulate import Result, Segment
 
 
 def summary(p: Prepared, res: Result, band: float | None = None) -> dict[str, Any]:
     """The numbers the summary table and ``--json`` show. ``band``: the settle
     band instead of the default ones; the run must have been followed with
-    it (``dbmc.simulate.Trajectory``'s ``band``)."""
+    it (``dbmc.trajectory.Trajectory``'s ``band``)."""
     first = res.segments[0]
     segs = []
     for seg, fig in zip(res.segments, res.figures, strict=True):

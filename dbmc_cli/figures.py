@@ -14,8 +14,9 @@ from tqdm import tqdm
 
 from dbmc import faults, summary
 from dbmc.errors import DbmcError
+from dbmc.result import Result
 from dbmc.scenario import Prepared
-from dbmc.simulate import Result, reference
+from dbmc.simulate import reference
 from dbmc_cli import report
 from dbmc_io import files
 from orchestrator import scenario_args

@@ -11,8 +11,8 @@ import numpy as np
 from dbmc import checks
 from dbmc.errors import DbmcError
 from dbmc.gains import PPT, PT
+from dbmc.result import Result
 from dbmc.scenario import Prepared, distance_unit
-from dbmc.simulate import Result
 from dbmc_io.files import atomic_path
 
 

@@ -14,7 +14,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from dbmc import scenario, sizes, summary
+from dbmc import scenario, summary
 from dbmc.errors import DbmcError
 from dbmc.simulate import reference
 from dbmc_io import files
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     for v in values:  # fail fast, before any process starts, on a bad key or value
         d = json.loads(json.dumps(data))
         scenario.override(d, f"{key}={v}")
-        sizes.check_scenario_graph(scenario.from_dict(d), files.machine_memory())
+        scenario.check_graph_size(scenario.from_dict(d), files.machine_memory())
     jobs = [(v, s) for v in values for s in range(args.seeds)]
     rows: list[dict[str, Any]] = []
     with (

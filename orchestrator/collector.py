@@ -6,7 +6,7 @@ The rule (also in the README, "Digests"):
   rounds, on ``host/<H>/digest``, per round the largest and smallest error of
   its agents against the truth in force (under faults the truth rows of
   ``dbmc.digest``: who is counted, who is unreachable), and its agents'
-  states at the rounds ``dbmc.simulate.Trajectory`` records (none when our
+  states at the rounds ``dbmc.trajectory.Trajectory`` records (none when our
   recorder runs: they are read back from the recording). Round k is
   complete once every host's digest covering k is in; its global extremes
   are the max and min of the hosts' (exact: max and min combine). The
@@ -49,7 +49,7 @@ from dbmc import keys, wire
 from dbmc.faults import PublishPlan
 from dbmc.messages import Digest, MessageError
 from dbmc.rounds import RoundAssembler
-from dbmc.simulate import Trajectory
+from dbmc.trajectory import Trajectory
 from net import batch
 
 

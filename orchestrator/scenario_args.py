@@ -11,7 +11,7 @@ from typing import Any
 
 import networkx as nx
 
-from dbmc import faults, scenario, sizes
+from dbmc import faults, scenario
 from dbmc.errors import DbmcError
 from dbmc.graphs import PARSERS
 from dbmc_io import files
@@ -180,9 +180,9 @@ def prepare_checked(
     """``scenario.prepare`` after the memory estimates (``dbmc.sizes``): a
     run too large for this machine is refused before anything is allocated."""
     limit = files.machine_memory()
-    sizes.check_scenario_graph(sc, limit)
+    scenario.check_graph_size(sc, limit)
     g = graph_of(sc, base)
     if run:
         procs = procs_of(sc) if swarm else None
-        sizes.check_scenario_run(sc, g.number_of_nodes(), g.number_of_edges(), limit, procs)
+        scenario.check_run_size(sc, g.number_of_nodes(), g.number_of_edges(), limit, procs)
     return scenario.prepare(sc, g)

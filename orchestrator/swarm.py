@@ -92,9 +92,10 @@ from dbmc.messages import (
     decode_heard,
 )
 from dbmc.perturb import Perturbation
+from dbmc.result import Result
 from dbmc.scenario import Prepared
-from dbmc.simulate import Result, Trajectory
 from dbmc.topology import split
+from dbmc.trajectory import Trajectory
 from net import batch, security
 from orchestrator import procs
 from orchestrator.collector import DigestCollector, StateCollector
@@ -885,7 +886,7 @@ class Swarm:
         events reproduces the run. Announced on
         ``event/crash`` and ``event/kill`` at once; the live hosts apply them."""
         from dbmc.faults import Fault, FaultSchedule, crash_faults
-        from dbmc.simulate import event_round
+        from dbmc.timeline import event_round
 
         self._drain()  # the last rounds the dead host's agents sent, as every receiver got them
         p, col, hp = self.p, self.collector, self.hosts[h]

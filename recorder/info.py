@@ -3,7 +3,7 @@
 The run is rebuilt from the recording alone: the scenario from the config,
 the graph from ``recorder/topology`` (else from the scenario), prepared with
 ``dbmc.scenario``; the recorded run, round by round, goes through
-``dbmc.simulate.Trajectory`` and ``dbmc.summary`` — the very
+``dbmc.trajectory.Trajectory`` and ``dbmc.summary`` — the very
 checks ``dbmc simulate`` makes.
 
 Two ways to get the rounds, with the same result where both apply:
@@ -39,8 +39,9 @@ from dbmc import faults, scenario, summary
 from dbmc.errors import DbmcError
 from dbmc.faults import FaultSpec, PublishPlan
 from dbmc.perturb import Perturbation
+from dbmc.result import Result
 from dbmc.rounds import RoundAssembler
-from dbmc.simulate import Result, Trajectory
+from dbmc.trajectory import Trajectory
 from recorder import graph as graph_mod
 from recorder import reader
 from recorder.reader import Recording

@@ -148,17 +148,16 @@ def test_a_long_line_is_laid_out_in_linear_time() -> None:
 
 
 def test_size_estimate_names_the_largest_part() -> None:
-    from dbmc import sizes
     from dbmc.errors import DbmcError
-    from dbmc.scenario import from_dict
+    from dbmc.scenario import check_run_size, from_dict
 
     sc = from_dict({"run": {"duration": 100.0, "dt": 0.01}, "links": {"delay": 5}})
-    sizes.check_scenario_run(sc, 500, 1000, 1e9, None)  # fits in 1 GB
+    check_run_size(sc, 500, 1000, 1e9, None)  # fits in 1 GB
     with pytest.raises(DbmcError, match="recorded states") as e:
-        sizes.check_scenario_run(sc, 100_000, 200_000, 1e8, None)
+        check_run_size(sc, 100_000, 200_000, 1e8, None)
     assert "lower run.record_budget_mb" in str(e.value)
     with pytest.raises(DbmcError, match="agent host processes"):
-        sizes.check_scenario_run(from_dict({"run": {"procs": 64}}), 500, 1000, 4e9, 64)
+        check_run_size(from_dict({"run": {"procs": 64}}), 500, 1000, 4e9, 64)
 
 
 # -- graph files ----------------------------------------------------------------

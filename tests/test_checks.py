@@ -8,8 +8,9 @@ import pytest
 
 from dbmc import checks, gains
 from dbmc.graphs import line
-from dbmc.simulate import Event, Trajectory
+from dbmc.timeline import TimelineEvent
 from dbmc.topology import compile_graph
+from dbmc.trajectory import Trajectory
 
 TOPO = compile_graph(line(4))  # x* = 0, 1, 2, 3; D(G) = 4
 XS = np.array([0.0, 1.0, 2.0, 3.0])
@@ -63,7 +64,7 @@ def test_pt_not_exact_after_tbar_fails() -> None:
 
 def test_source_change_rebases_the_errors_and_splits_segments() -> None:
     # At round 2 the source moves to node "4": x* becomes 3, 2, 1, 0.
-    events = [Event(2, ("4",), None)]
+    events = [TimelineEvent(2, ("4",), None)]
     xs_new = np.array([3.0, 2.0, 1.0, 0.0])
     traj = Trajectory(TOPO, gains.Nominal(1.0), 1.0, ("1",), 3, events)
     traj.add(0, XS + 1)

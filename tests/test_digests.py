@@ -10,9 +10,11 @@ import numpy as np
 from agent.digest import Digester
 from dbmc import keys, runconfig, scenario
 from dbmc.messages import Digest, HostSlice
+from dbmc.result import Result
 from dbmc.runconfig import HostConfig
-from dbmc.simulate import Result, Simulation, Trajectory, reference
+from dbmc.simulate import Simulation, reference
 from dbmc.topology import split
+from dbmc.trajectory import Trajectory
 from orchestrator.collector import DigestCollector
 from orchestrator.swarm import truth_messages
 
@@ -281,8 +283,8 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
 
     from dbmc.digest import Truths, digest, from_round, slices, truth_rows
     from dbmc.faults import Fault, FaultSchedule, crash_faults
-    from dbmc.simulate import event_round
     from dbmc.summary import summary
+    from dbmc.timeline import event_round
 
     p, groups = faulty(3)
     p = dataclasses.replace(p, faults=FaultSchedule())  # the death alone

@@ -14,7 +14,8 @@ import pytest
 
 from dbmc import checks, faults, scenario, summary
 from dbmc.errors import DbmcError
-from dbmc.simulate import Result, reference
+from dbmc.result import Result
+from dbmc.simulate import reference
 from tests.helpers import dbmc
 
 DT = 0.1

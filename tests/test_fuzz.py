@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbmc import scenario, sizes, wire
+from dbmc import scenario, wire
 from dbmc.errors import DbmcError
 from dbmc_io import files
 from orchestrator import scenario_args
@@ -171,7 +171,7 @@ def small(sc: scenario.Scenario) -> bool:
 def load(data: dict[str, Any]) -> None:
     """What ``dbmc simulate`` does with a scenario before its first round."""
     sc = scenario.from_dict(data)
-    sizes.check_scenario_graph(sc, 1e9)
+    scenario.check_graph_size(sc, 1e9)
     if small(sc):
         scenario_args.prepare_checked(sc, None)
 

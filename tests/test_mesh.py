@@ -27,7 +27,8 @@ import net
 from agent import host
 from dbmc import keys
 from dbmc.messages import HostSlice
-from dbmc.simulate import Result, reference
+from dbmc.result import Result
+from dbmc.simulate import reference
 from dbmc_cli.main import build_parser
 from orchestrator import scenario_args
 from tests import netns

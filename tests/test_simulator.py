@@ -10,8 +10,10 @@ from dbmc import checks, gains, scenario, truth
 from dbmc.graphs import line, random_geometric
 from dbmc.links import build_links
 from dbmc.perturb import PerturbationSpec
-from dbmc.simulate import SERIES_MIN_POINTS, Event, Simulation, reference, run
+from dbmc.simulate import Simulation, reference, run
+from dbmc.timeline import TimelineEvent
 from dbmc.topology import compile_graph
+from dbmc.trajectory import SERIES_MIN_POINTS
 
 
 def test_constant_delay_on_a_line_matches_a_hand_computed_recursion() -> None:
@@ -39,7 +41,7 @@ def test_reordering_changes_nothing_bit_for_bit() -> None:
     x0 = tr.x_star + np.random.default_rng(1).uniform(0, 5, topo.n)
     links = build_links(topo, delay=1, jitter=2, loss=0.1, seed=3)
     pert = PerturbationSpec("sinusoid", 0.9, 1.1, seed=2)
-    events = [Event(0, None, True), Event(60, ("20",), None), Event(120, None, False)]
+    events = [TimelineEvent(0, None, True), TimelineEvent(60, ("20",), None), TimelineEvent(120, None, False)]
     runs = []
     for reorder in (False, True):
         sim = Simulation(topo, gains.PPT(1.0, 1e-3), ["1"], x0, 0.02, links, pert, reorder=reorder)
@@ -72,7 +74,7 @@ def test_recording_stays_within_the_memory_budget() -> None:
 def test_source_change_pins_new_sources_and_reconverges() -> None:
     topo = compile_graph(line(10))
     sim = Simulation(topo, gains.Nominal(5.0), ["1"], np.arange(10.0), 0.05)
-    res = run(sim, 800, [Event(400, ("10",), None)])
+    res = run(sim, 800, [TimelineEvent(400, ("10",), None)])
     assert res.max_abs[399] < 1e-6
     assert res.max_e[400] > 1.0  # re-based on the new truth
     assert res.rec_x[-1][9] == 0.0

@@ -15,8 +15,10 @@ import pytest
 
 from dbmc import checks, scenario, segstats, summary
 from dbmc.gains import PPT, PT, Nominal
+from dbmc.result import Result
 from dbmc.segstats import SegmentTracker
-from dbmc.simulate import Result, Trajectory, reference
+from dbmc.simulate import reference
+from dbmc.trajectory import Trajectory
 from dbmc_cli.main import main
 from recorder.stream import LagStats
 

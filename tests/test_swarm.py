@@ -22,8 +22,9 @@ import zenoh
 import net
 from dbmc import keys, wire
 from dbmc.messages import Digest
+from dbmc.result import Result
 from dbmc.scenario import Prepared
-from dbmc.simulate import Result, reference
+from dbmc.simulate import reference
 from dbmc_cli.main import build_parser
 from orchestrator import scenario_args
 
