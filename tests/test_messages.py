@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dbmc import codec
 from dbmc import messages as m
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -89,7 +90,9 @@ truths = st.builds(m.Truth, counts, nonneg, id_sets, st.lists(finite, max_size=8
                    st.one_of(st.none(), finite))
 events = st.one_of(
     st.builds(lambda k, t, s: m.Event(k, t, "sources", {"sources": s}), counts, nonneg, id_sets),
-    st.builds(lambda k, t, on: m.Event(k, t, "perturbation", {"on": on}), counts, nonneg, st.booleans()),
+    st.builds(
+        lambda k, t, on: m.Event(k, t, "perturbation", {"on": on}), counts, nonneg, st.booleans()
+    ),
 )
 host_stats = st.builds(
     m.HostStats, names, counts, counts, counts, counts, counts, counts,
@@ -207,9 +210,9 @@ def test_nested_fields_are_named_by_their_path() -> None:
 
 
 def test_oversized_payloads_are_refused_unread(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(m, "MAX_BYTES", 64)
+    monkeypatch.setattr(codec, "MAX_BYTES", 64)
     assert raises_on(m.Start, json.dumps({"t0": 1.0, "pad": "x" * 64}).encode()).field == "start"
-    long_id = {**example(m.Stop), "reason": "x" * (m.MAX_STR + 1)}
+    long_id = {**example(m.Stop), "reason": "x" * (codec.MAX_STR + 1)}
     monkeypatch.undo()
     assert raises_on(m.Stop, json.dumps(long_id).encode()).field == "reason"
 
