@@ -82,7 +82,7 @@ from dbmc.messages import (
     REJOIN_LATER,
     Claim,
     DigestTruth,
-    Event,
+    EventMessage,
     Held,
     HostSlice,
     HostStats,
@@ -368,7 +368,7 @@ class Host:
                 if code == FOREIGN_TRUTH:
                     DigestTruth.decode(data, len(self.cfg.ids))
                 else:
-                    {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: Event}[code].decode(data)
+                    {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: EventMessage}[code].decode(data)
             except MessageError:
                 self.malformed_ctrl += 1
                 return
@@ -389,7 +389,7 @@ class Host:
             raise Stopped("stopped by the orchestrator")
         elif code == EVENT:
             try:
-                ev = Event.decode(data)
+                ev = EventMessage.decode(data)
                 fault = ev.fields.get("fault")
                 spec = None if fault is None else faults.from_entry(f"event/{ev.kind}", fault)
             except DbmcError:

@@ -7,8 +7,8 @@ sends another is one of these frozen dataclasses:
     HostSlice       ctrl/config?host=H           what one agent host needs
     Start           ctrl/start                   t0 of round 0
     Stop            ctrl/stop                    why the run ended, states published
-    Truth           truth                        x* of a source set, from a round on
-    Event           event/<kind>                 a timeline event as it took effect
+    TruthMessage    truth                        x* of a source set, from a round on
+    EventMessage    event/<kind>                 a timeline event as it took effect
     HostStats       host/<H>/stats               an agent host's counters at its end
     Digest          host/<H>/digest              a burst of rounds of one host's agents:
                                                  error extremes, sampled states
@@ -25,7 +25,7 @@ and ``from_obj(obj)``. ``decode`` checks every field and the exact field set,
 and raises ``MessageError(field, problem)`` — the only exception malformed
 input can raise — so a process drops and counts what it cannot read instead
 of dying. A class's ``check`` adds what one field says of another. An
-``Event``'s fields depend on its kind (``EVENT_FIELDS``): a new kind of
+``EventMessage``'s fields depend on its kind (``EVENT_FIELDS``): a new kind of
 event is one more entry there, not a new message type.
 """
 
@@ -307,9 +307,9 @@ class Stop(Message, what="stop"):
 
 # -- truth ------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Truth(Message, what="truth"):
+class TruthMessage(Message, what="truth"):
     """x* of the source set ``sources``, in effect from ``round`` (sim time
-    ``t``) on."""
+    ``t``) on (``dbmc.truth.Truth`` is the truth itself)."""
 
     round: Annotated[int, Int(0)]
     t: Annotated[float, Float(0.0)]
@@ -345,10 +345,10 @@ EVENT_FIELDS: dict[str, tuple[str, ...]] = {
 
 
 @dataclass(frozen=True)
-class Event(Message, what="event"):
+class EventMessage(Message, what="event"):
     """A timeline event of ``kind`` as it took effect at ``round`` (sim time
     ``t``); ``fields`` holds what ``EVENT_FIELDS[kind]`` names, written into
-    the message itself."""
+    the message itself (the simulator's ``TimelineEvent`` is a planned one)."""
 
     round: Annotated[int, Int(0)]
     t: Annotated[float, Float(0.0)]

@@ -28,7 +28,7 @@ from dbmc.gains import Gain, from_params
 from dbmc.links import Links
 from dbmc.messages import (
     AgentSlice,
-    Event,
+    EventMessage,
     FaultIn,
     FlagChange,
     HostFaults,
@@ -36,7 +36,7 @@ from dbmc.messages import (
     LinkIn,
     RunDescription,
     TimelineEntry,
-    Truth,
+    TruthMessage,
     TruthSlice,
 )
 from dbmc.perturb import PerturbationSpec
@@ -44,7 +44,7 @@ from dbmc.perturb import PerturbationSpec
 if TYPE_CHECKING:  # annotations only: agent hosts import this module without networkx
     from dbmc.scenario import Prepared
     from dbmc.topology import Topology
-    from dbmc.truth import Truth as TruthOf
+    from dbmc.truth import Truth
 
 
 def timeline(p: Prepared) -> tuple[TimelineEntry, ...]:
@@ -64,18 +64,18 @@ def edges(topo: Topology) -> tuple[tuple[int, int, float], ...]:
     )
 
 
-def truth_message(k: int, dt: float, sources: tuple[str, ...], tr: TruthOf) -> Truth:
+def truth_message(k: int, dt: float, sources: tuple[str, ...], tr: Truth) -> TruthMessage:
     """The truth of ``sources`` (``dbmc.truth``), in effect from round k on."""
-    return Truth(k, k * dt, tuple(sources), tuple(tr.x_star.tolist()), int(tr.diameter), tr.zeta)
+    return TruthMessage(k, k * dt, tuple(sources), tuple(tr.x_star.tolist()), int(tr.diameter), tr.zeta)
 
 
-def event_messages(e: TimelineEntry) -> list[Event]:
+def event_messages(e: TimelineEntry) -> list[EventMessage]:
     """What the timeline entry announces once it took effect: one event per change."""
     out = []
     if e.sources is not None:
-        out.append(Event(e.round, e.t, "sources", {"sources": e.sources}))
+        out.append(EventMessage(e.round, e.t, "sources", {"sources": e.sources}))
     if e.perturbation is not None:
-        out.append(Event(e.round, e.t, "perturbation", {"on": e.perturbation}))
+        out.append(EventMessage(e.round, e.t, "perturbation", {"on": e.perturbation}))
     return out
 
 
@@ -148,7 +148,7 @@ def host_slice(
     p: Prepared,
     run: str,
     agents: list[int],
-    truths: Sequence[Truth],
+    truths: Sequence[TruthMessage],
     sample_every: int,
     restarts: dict[int, dict[int, float]] | None = None,
     digests: bool = True,

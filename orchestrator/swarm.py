@@ -78,7 +78,7 @@ from dbmc.messages import (
     REJOIN_LATER,
     Claim,
     DigestTruth,
-    Event,
+    EventMessage,
     Heard,
     Held,
     HostStats,
@@ -88,7 +88,7 @@ from dbmc.messages import (
     Start,
     Stop,
     TimelineEntry,
-    Truth,
+    TruthMessage,
     decode_heard,
 )
 from dbmc.perturb import Perturbation
@@ -174,7 +174,7 @@ class Outcome:
     notes: list[str] = field(default_factory=list)  # faults the run lived through
 
 
-def truth_messages(p: Prepared, traj: Trajectory) -> list[Truth]:
+def truth_messages(p: Prepared, traj: Trajectory) -> list[TruthMessage]:
     """One truth message per source set of the run, with the round it applies from."""
     sets = [(0, tuple(p.truth.sources))]
     sets += [(e.round, tuple(e.sources)) for e in p.events if e.sources is not None]
@@ -553,7 +553,7 @@ class Swarm:
         self.pub_start.put(Start(self.t0).encode())
         self._t_start = time.monotonic()
 
-    def _put_event(self, msg: Event) -> None:
+    def _put_event(self, msg: EventMessage) -> None:
         """An event on ``event/<kind>``, stamped as ctrl/* is (hosts and the
         recorder ignore unstamped ones) and reliable: a lost kill would leave
         the dead agents' neighbours waiting."""
@@ -575,7 +575,7 @@ class Swarm:
         for f in self.schedule.at(k):
             if id(f) in self._dynamic:
                 continue  # announced when its host died
-            msg = Event(k, k * dt, f.kind, {"fault": f.spec.to_entry()})
+            msg = EventMessage(k, k * dt, f.kind, {"fault": f.spec.to_entry()})
             self._put_event(msg)
 
     def _follow(self) -> None:
@@ -913,7 +913,7 @@ class Swarm:
         # The kill first: until the crash arrives too, a host still waits for
         # the dead agents, so it cannot step past the kill round without it.
         for f in sorted(new, key=lambda f: f.kind != "kill"):
-            msg = Event(f.round, f.round * dt, f.kind, {"fault": f.spec.to_entry()})
+            msg = EventMessage(f.round, f.round * dt, f.kind, {"fault": f.spec.to_entry()})
             self._put_event(msg)
         detected = time.monotonic()
         self.failures[h] = {
@@ -1096,7 +1096,9 @@ class Swarm:
         else:
             self._digests_after_rejoin(h, fault.round)  # h is live again: it gets its truth too
         dt = p.scenario.run.dt
-        self._put_event(Event(fault.round, fault.round * dt, "restart", {"fault": fault.spec.to_entry()}))
+        self._put_event(
+            EventMessage(fault.round, fault.round * dt, "restart", {"fault": fault.spec.to_entry()})
+        )
         self.dead_published[h] = int(record["published"])
         hp = self.hosts[h]
         by = "--restart-hosts" if h in self.respawned else "dbmc agent --rejoin"

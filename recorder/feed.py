@@ -23,7 +23,7 @@ import zenoh
 import net
 from dbmc import keys, runconfig, wire
 from dbmc.errors import DbmcError
-from dbmc.messages import Event, RunDescription, Stop, Truth
+from dbmc.messages import EventMessage, RunDescription, Stop, TruthMessage
 from dbmc.scenario import Prepared
 from dbmc.simulate import reference
 
@@ -32,7 +32,7 @@ class Publisher:
     """A run's orchestrator side and its agents' publishers, on one session."""
 
     def __init__(
-        self, session: zenoh.Session, run: str, describe: RunDescription, truths: list[Truth]
+        self, session: zenoh.Session, run: str, describe: RunDescription, truths: list[TruthMessage]
     ) -> None:
         self.session, self.run = session, run
         self.ids: list[str] = list(describe.ids)
@@ -83,7 +83,7 @@ class Publisher:
             self._ctrl[rel] = net.Stamped(pub)
         self._ctrl[rel].put(payload)
 
-    def put_event(self, ev: Event) -> None:
+    def put_event(self, ev: EventMessage) -> None:
         self._put_ctrl(keys.rel_of(self.run, keys.event(self.run, ev.kind)), ev.encode())
 
     def state(self, index: int, payload: bytes) -> None:
@@ -107,10 +107,10 @@ class Feed:
     """What a lockstep swarm of a prepared scenario publishes."""
 
     describe: RunDescription
-    truths: list[Truth]
+    truths: list[TruthMessage]
     x: np.ndarray  # (rounds+1, n): every node's state after every round
     epochs: np.ndarray  # (rounds+1,)
-    events: dict[int, list[Event]]  # round -> what is announced then
+    events: dict[int, list[EventMessage]]  # round -> what is announced then
     dt: float
 
     def payloads(self, k: int) -> Iterator[tuple[int, bytes]]:
@@ -126,12 +126,12 @@ def reference_feed(p: Prepared, run: str) -> Feed:
     res = reference(replace(p, scenario=sc))
     assert len(res.rec_rounds) == p.rounds + 1
     dt = sc.run.dt
-    truths: list[Truth] = []
+    truths: list[TruthMessage] = []
     for seg in res.segments:
         if truths and truths[-1].sources == seg.sources:
             continue
         truths.append(runconfig.truth_message(seg.start, dt, seg.sources, seg.truth))
-    events: dict[int, list[Event]] = {}
+    events: dict[int, list[EventMessage]] = {}
     for e in runconfig.timeline(p):
         events.setdefault(e.round, []).extend(runconfig.event_messages(e))
     epochs = np.array([p.gain.epoch(k * dt) for k in range(p.rounds + 1)], dtype=np.int64)

@@ -43,7 +43,7 @@ import zenoh
 import net
 from dbmc import keys, wire
 from dbmc.errors import DbmcError
-from dbmc.messages import Event, Heard, MessageError, RunDescription, Stop, Truth, encode_heard
+from dbmc.messages import EventMessage, Heard, MessageError, RunDescription, Stop, TruthMessage, encode_heard
 from dbmc_io import files
 from net import batch, security
 from recorder import graph as graph_mod
@@ -402,13 +402,13 @@ class Recorder:
         t: float | None = None
         try:
             if key == self.truth_key:
-                truth = Truth.decode(payload)
+                truth = TruthMessage.decode(payload)
                 if not self.live.truths.add(truth.to_obj()):
                     return
             elif key == self.stop_key:
                 self.stop = Stop.decode(payload)
             elif key.startswith(self.event_prefix):
-                t = Event.decode(payload).t
+                t = EventMessage.decode(payload).t
         except (MessageError, ValueError) as exc:
             self.bad(key, payload, recv_ns, "malformed", f"bad message: {exc}")
             return

@@ -29,7 +29,7 @@ from tqdm import tqdm
 import net
 from dbmc import keys, wire
 from dbmc.errors import DbmcError
-from dbmc.messages import MessageError, Truth
+from dbmc.messages import MessageError, TruthMessage
 from dbmc.scenario import RUN_ID
 from recorder import reader
 from recorder.feed import Publisher
@@ -232,9 +232,9 @@ def _stream(
         return n_states
 
 
-def truth_of(o: reader.Other) -> Truth:
+def truth_of(o: reader.Other) -> TruthMessage:
     try:
-        return Truth.from_obj(o.obj)
+        return TruthMessage.from_obj(o.obj)
     except MessageError as exc:
         raise DbmcError(
             f"a recorded truth message does not parse ({exc}); recorded by an older dbmc?"

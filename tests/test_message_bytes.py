@@ -108,11 +108,11 @@ def instances() -> dict[str, Any]:
         "Held": m.Held("h0", 120),
         "Start": m.Start(1765000000.123456),
         "Stop": m.Stop("rounds done", 12000),
-        "Truth": m.Truth(0, 0.0, ("a",), (0.0, 1.0, 2.5), 2, 0.5),
-        "Truth_nozeta": m.Truth(30, 0.3, (), (), 0, None),
-        "Event_sources": m.Event(5, 0.05, "sources", {"sources": ("b", "c")}),
-        "Event_perturbation": m.Event(6, 0.06, "perturbation", {"on": False}),
-        "Event_fault": m.Event(150, 1.5, "kill", {"fault": FAULT}),
+        "TruthMessage": m.TruthMessage(0, 0.0, ("a",), (0.0, 1.0, 2.5), 2, 0.5),
+        "TruthMessage_nozeta": m.TruthMessage(30, 0.3, (), (), 0, None),
+        "EventMessage_sources": m.EventMessage(5, 0.05, "sources", {"sources": ("b", "c")}),
+        "EventMessage_perturbation": m.EventMessage(6, 0.06, "perturbation", {"on": False}),
+        "EventMessage_fault": m.EventMessage(150, 1.5, "kill", {"fault": FAULT}),
         "HostStats": m.HostStats(
             "h0", 2, 10, 22, 40, 20, 40, {"malformed": 0, "late": 3}, 1, 2, 50.5, 0.25, 1.0, "done"
         ),
@@ -204,13 +204,15 @@ EXPECTED: dict[str, bytes] = {
     "Held": b'{"host": "h0", "round": 120}',
     "Start": b'{"t0": 1765000000.123456}',
     "Stop": b'{"reason": "rounds done", "published": 12000}',
-    "Truth": (
+    "TruthMessage": (
         b'{"round": 0, "t": 0.0, "sources": ["a"], "x_star": [0.0, 1.0, 2.5], "diameter": 2, "zeta": 0.5}'
     ),
-    "Truth_nozeta": b'{"round": 30, "t": 0.3, "sources": [], "x_star": [], "diameter": 0, "zeta": null}',
-    "Event_sources": b'{"round": 5, "t": 0.05, "kind": "sources", "sources": ["b", "c"]}',
-    "Event_perturbation": b'{"round": 6, "t": 0.06, "kind": "perturbation", "on": false}',
-    "Event_fault": (
+    "TruthMessage_nozeta": (
+        b'{"round": 30, "t": 0.3, "sources": [], "x_star": [], "diameter": 0, "zeta": null}'
+    ),
+    "EventMessage_sources": b'{"round": 5, "t": 0.05, "kind": "sources", "sources": ["b", "c"]}',
+    "EventMessage_perturbation": b'{"round": 6, "t": 0.06, "kind": "perturbation", "on": false}',
+    "EventMessage_fault": (
         b'{"round": 150, "t": 1.5, "kind": "kill", "fault": {"t": 1.5, "kill": ["3", "4"], "until": 2.0}}'
     ),
     "HostStats": (

@@ -86,12 +86,12 @@ def digests(draw: Any) -> m.Digest:
 
 starts = st.builds(m.Start, nonneg)
 stops = st.builds(m.Stop, names, counts)
-truths = st.builds(m.Truth, counts, nonneg, id_sets, st.lists(finite, max_size=8).map(tuple), counts,
+truths = st.builds(m.TruthMessage, counts, nonneg, id_sets, st.lists(finite, max_size=8).map(tuple), counts,
                    st.one_of(st.none(), finite))
 events = st.one_of(
-    st.builds(lambda k, t, s: m.Event(k, t, "sources", {"sources": s}), counts, nonneg, id_sets),
+    st.builds(lambda k, t, s: m.EventMessage(k, t, "sources", {"sources": s}), counts, nonneg, id_sets),
     st.builds(
-        lambda k, t, on: m.Event(k, t, "perturbation", {"on": on}), counts, nonneg, st.booleans()
+        lambda k, t, on: m.EventMessage(k, t, "perturbation", {"on": on}), counts, nonneg, st.booleans()
     ),
 )
 host_stats = st.builds(
@@ -107,8 +107,8 @@ STRATEGIES = {
     m.Held: st.builds(m.Held, names, counts),
     m.Start: starts,
     m.Stop: stops,
-    m.Truth: truths,
-    m.Event: events,
+    m.TruthMessage: truths,
+    m.EventMessage: events,
     m.HostStats: host_stats,
 }
 TYPES = list(STRATEGIES)
@@ -140,8 +140,8 @@ EXAMPLES: dict[type, Any] = {
     m.Held: m.Held("h0", 120),
     m.Start: m.Start(1.5),
     m.Stop: m.Stop("done", 12),
-    m.Truth: m.Truth(0, 0.0, ("a",), (0.0, 1.0), 1, 0.5),
-    m.Event: m.Event(5, 0.05, "sources", {"sources": ("b",)}),
+    m.TruthMessage: m.TruthMessage(0, 0.0, ("a",), (0.0, 1.0), 1, 0.5),
+    m.EventMessage: m.EventMessage(5, 0.05, "sources", {"sources": ("b",)}),
     m.HostStats: m.HostStats("h0", 2, 10, 22, 40, 20, 40, {"malformed": 0}, 0, 0, 50.0, 0.25, 1.0, "done"),
 }
 
@@ -200,9 +200,9 @@ def test_nested_fields_are_named_by_their_path() -> None:
     obj["edges"] = [[0, 5, 1.0]]
     assert raises_on(m.RunDescription, json.dumps(obj).encode()).field == "edges[0][1]"
     ev = {"round": 1, "t": 0.1, "kind": "sources", "on": True}
-    assert raises_on(m.Event, json.dumps(ev).encode()).field == "sources"
+    assert raises_on(m.EventMessage, json.dumps(ev).encode()).field == "sources"
     ev = {"round": 1, "t": 0.1, "kind": "meteor", "sources": []}
-    assert raises_on(m.Event, json.dumps(ev).encode()).field == "kind"
+    assert raises_on(m.EventMessage, json.dumps(ev).encode()).field == "kind"
     gain = {**example(m.HostSlice), "gain": {"kind": "ppt", "Ts": -1.0, "delta": 0.1}}
     assert raises_on(m.HostSlice, json.dumps(gain).encode()).field == "gain"
     ids = {**example(m.RunDescription), "ids": ["a", "a"]}

@@ -19,7 +19,7 @@ from cryptography import x509
 import net
 from dbmc import faults, keys, wire
 from dbmc.errors import DbmcError
-from dbmc.messages import Event, Start, Stop
+from dbmc.messages import EventMessage, Start, Stop
 from net import certs, security
 from tests.test_swarm import (
     LINE,
@@ -164,7 +164,7 @@ def test_a_forged_ctrl_stop_is_ignored_and_counted_by_hosts_and_recorder(
     )
     ids = prepared(sc).topo.ids
     fault = faults.from_entry("forged", {"t": 1.5, "kill": [ids[5]]}).to_entry()
-    kill = Event(150, 1.5, "kill", {"fault": fault})
+    kill = EventMessage(150, 1.5, "kill", {"fault": fault})
     npz = tmp_path / "swarm.npz"
     args = ["--connect", swarm_router, "--run-id", "fs", "--procs", "2", "--out", str(npz)]
     proc = launch_recorded(swarm_procs, sc, tmp_path, *args)
