@@ -77,6 +77,7 @@ import net
 from agent.agents import AgentSet
 from agent.digest import Digester
 from dbmc import faults, keys
+from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
 from dbmc.messages import (
     REJOIN_LATER,
@@ -86,7 +87,6 @@ from dbmc.messages import (
     Held,
     HostSlice,
     HostStats,
-    MessageError,
     Rejoin,
     Start,
     Stop,

@@ -20,13 +20,14 @@ sends another is one of these frozen dataclasses:
 
 Each is its fields alone: every field carries its spec (``dbmc.codec``:
 type, bounds, wire name, whether the wire may leave it out), and the one
-codec gives each class ``encode() -> bytes``, ``decode(bytes)``, ``to_obj()``
-and ``from_obj(obj)``. ``decode`` checks every field and the exact field set,
-and raises ``MessageError(field, problem)`` — the only exception malformed
-input can raise — so a process drops and counts what it cannot read instead
-of dying. A class's ``check`` adds what one field says of another. An
-``EventMessage``'s fields depend on its kind (``EVENT_FIELDS``): a new kind of
-event is one more entry there, not a new message type.
+codec gives each class ``encode() -> bytes``, ``decode(bytes)``,
+``to_obj()`` and ``from_obj(obj)``. ``decode`` checks every field and the
+exact field set, and raises ``dbmc.codec.MessageError(field, problem)`` —
+the only exception malformed input can raise — so a process drops and
+counts what it cannot read instead of dying. A class's ``check`` adds what
+one field says of another. An ``EventMessage``'s fields depend on its kind
+(``EVENT_FIELDS``): a new kind of event is one more entry there, not a new
+message type.
 """
 
 from __future__ import annotations

@@ -46,8 +46,9 @@ from collections import Counter
 import numpy as np
 
 from dbmc import keys, wire
+from dbmc.codec import MessageError
 from dbmc.faults import PublishPlan
-from dbmc.messages import Digest, MessageError
+from dbmc.messages import Digest
 from dbmc.rounds import RoundAssembler
 from dbmc.simulate import Trajectory
 from net import batch

@@ -72,6 +72,7 @@ import zenoh
 import net
 from dbmc import digest as digest_mod
 from dbmc import keys, runconfig
+from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
 from dbmc.faults import PublishPlan
 from dbmc.messages import (
@@ -82,7 +83,6 @@ from dbmc.messages import (
     Heard,
     Held,
     HostStats,
-    MessageError,
     Rejoin,
     RunDescription,
     Start,

@@ -50,8 +50,9 @@ from mcap.records import (
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, get_chunk_data_stream
 from tqdm import tqdm
 
+from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
-from dbmc.messages import MessageError, RunDescription
+from dbmc.messages import RunDescription
 from dbmc_io import files
 from recorder.mcaplog import META_COUNTS, META_RECORDING, relative
 

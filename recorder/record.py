@@ -42,8 +42,9 @@ import zenoh
 
 import net
 from dbmc import keys, wire
+from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
-from dbmc.messages import EventMessage, Heard, MessageError, RunDescription, Stop, TruthMessage, encode_heard
+from dbmc.messages import EventMessage, Heard, RunDescription, Stop, TruthMessage, encode_heard
 from dbmc_io import files
 from net import batch, security
 from recorder import graph as graph_mod

@@ -28,8 +28,9 @@ from tqdm import tqdm
 
 import net
 from dbmc import keys, wire
+from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
-from dbmc.messages import MessageError, TruthMessage
+from dbmc.messages import TruthMessage
 from dbmc.scenario import RUN_ID
 from recorder import reader
 from recorder.feed import Publisher

@@ -280,4 +280,4 @@ def test_the_pinned_heard_answer_decodes() -> None:
 def test_every_message_class_is_pinned() -> None:
     classes = {type(x).__name__ for x in instances().values()}
     declared = {k for k, v in vars(m).items() if isinstance(v, type) and v.__module__ == m.__name__}
-    assert declared - {"MessageError"} <= classes | {"HeardAnswer"}
+    assert declared <= classes | {"HeardAnswer"}  # the "Heard" bytes are a HeardAnswer (encode_heard)

@@ -161,8 +161,8 @@ def wrong_value(v: Any) -> Any:
     return 7 if isinstance(v, str) else "seven"
 
 
-def raises_on(cls: type, data: bytes, field: str | None = None) -> m.MessageError:
-    with pytest.raises(m.MessageError) as info:
+def raises_on(cls: type, data: bytes, field: str | None = None) -> codec.MessageError:
+    with pytest.raises(codec.MessageError) as info:
         cls.decode(data)
     if field is not None:
         assert info.value.field == field or info.value.field.startswith((field + ".", field + "[")), (
@@ -232,7 +232,7 @@ def test_anything_else_raises_only_message_error(cls: type) -> None:
     @given(st.dictionaries(st.sampled_from(keys_), json_values, max_size=len(keys_)) | st.binary(max_size=40))
     def check(v: Any) -> None:
         data = v if isinstance(v, bytes) else json.dumps(v).encode()
-        with contextlib.suppress(m.MessageError):
+        with contextlib.suppress(codec.MessageError):
             cls.decode(data)
 
     check()
