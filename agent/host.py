@@ -77,16 +77,16 @@ import net
 from agent.agents import AgentSet
 from agent.digest import Digester
 from dbmc import faults, keys
+from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
 from dbmc.messages import (
     REJOIN_LATER,
     Claim,
     DigestTruth,
-    Event,
+    EventMessage,
     Held,
     HostSlice,
     HostStats,
-    MessageError,
     Rejoin,
     Start,
     Stop,
@@ -368,7 +368,7 @@ class Host:
                 if code == FOREIGN_TRUTH:
                     DigestTruth.decode(data, len(self.cfg.ids))
                 else:
-                    {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: Event}[code].decode(data)
+                    {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: EventMessage}[code].decode(data)
             except MessageError:
                 self.malformed_ctrl += 1
                 return
@@ -389,7 +389,7 @@ class Host:
             raise Stopped("stopped by the orchestrator")
         elif code == EVENT:
             try:
-                ev = Event.decode(data)
+                ev = EventMessage.decode(data)
                 fault = ev.fields.get("fault")
                 spec = None if fault is None else faults.from_entry(f"event/{ev.kind}", fault)
             except DbmcError:
