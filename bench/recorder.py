@@ -42,9 +42,10 @@ from mcap.writer import CompressionType, Writer
 
 import net
 from dbmc import keys, scenario
-from recorder import reader
+from dbmc_io import reader
+from dbmc_io.layout import SCHEMAS
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
-from recorder.mcaplog import CHUNK_SIZE, SCHEMAS
+from recorder.mcaplog import CHUNK_SIZE
 from recorder.record import QUEUE, RCVBUF
 
 ROUNDS = 400  # 500 nodes x 401 rounds = 200,500 state messages

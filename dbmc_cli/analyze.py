@@ -7,7 +7,7 @@ import json
 from typing import Any
 
 from dbmc_cli import report
-from orchestrator import scenario_args
+from dbmc_io import scenario_args
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:

@@ -17,8 +17,7 @@ from dbmc.errors import DbmcError
 from dbmc.scenario import Prepared
 from dbmc.simulate import Result, reference
 from dbmc_cli import report
-from dbmc_io import files
-from orchestrator import scenario_args
+from dbmc_io import files, scenario_args
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 

@@ -11,8 +11,8 @@ from typing import Any
 from dbmc.errors import DbmcError
 from dbmc.scenario import Prepared
 from dbmc_cli import report, simulate
-from dbmc_io import files
-from orchestrator import program, scenario_args
+from dbmc_io import files, scenario_args
+from orchestrator import program
 from orchestrator.swarm import Outcome
 from recorder.record import foxglove_address
 from recorder.stream import has_display

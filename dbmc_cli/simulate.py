@@ -13,8 +13,7 @@ from dbmc import scenario, summary
 from dbmc.errors import DbmcError
 from dbmc.simulate import reference
 from dbmc_cli import report
-from dbmc_io import files
-from orchestrator import scenario_args
+from dbmc_io import files, reader, rebuild, scenario_args
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -52,9 +51,7 @@ def check_outputs(args: argparse.Namespace) -> None:
 
 def replay_faults(p: scenario.Prepared, path: Path) -> scenario.Prepared:
     """``p`` with the faults recorded in ``path`` as its fault timeline
-    (``recorder.info.recorded_faults``), other timeline entries kept."""
-    from recorder import info, reader
-
+    (``dbmc_io.rebuild.recorded_faults``), other timeline entries kept."""
     rec = reader.read(path)
     if list(rec.describe.ids) != list(p.topo.ids) or rec.describe.rounds != p.rounds:
         raise DbmcError(
@@ -62,7 +59,7 @@ def replay_faults(p: scenario.Prepared, path: Path) -> scenario.Prepared:
             f"({rec.n} nodes, {rec.describe.rounds} rounds; this scenario: {p.topo.n}, {p.rounds}); "
             f"give the scenario the swarm ran"
         )
-    return info.with_faults(p, info.recorded_faults(rec))
+    return rebuild.with_faults(p, rebuild.recorded_faults(rec))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -17,8 +17,7 @@ from tqdm import tqdm
 from dbmc import scenario, sizes, summary
 from dbmc.errors import DbmcError
 from dbmc.simulate import reference
-from dbmc_io import files
-from orchestrator import scenario_args
+from dbmc_io import files, scenario_args
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:

@@ -2,7 +2,7 @@
 
     python -m orchestrator scenarios/x.toml --procs 4
 
-1. Parse the scenario options (``orchestrator.scenario_args``) and the swarm
+1. Parse the scenario options (``dbmc_io.scenario_args``) and the swarm
    options (``add_arguments``); load and prepare the scenario.
 2. Run the swarm (``orchestrator.swarm.Swarm``), SIGTERM treated as Ctrl-C,
    with a progress bar of the rounds assembled.
@@ -28,7 +28,7 @@ import net
 from dbmc import faults, summary
 from dbmc.errors import DbmcError
 from dbmc.scenario import Prepared
-from orchestrator import scenario_args
+from dbmc_io import scenario_args
 from orchestrator.swarm import Options, Outcome, Swarm
 
 

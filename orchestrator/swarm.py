@@ -95,12 +95,13 @@ from dbmc.perturb import Perturbation
 from dbmc.scenario import Prepared
 from dbmc.simulate import Result, Trajectory
 from dbmc.topology import split
+from dbmc_io import reader
+from dbmc_io.layout import continuation
+from dbmc_io.rebuild import trajectory
 from net import batch, security
 from orchestrator import procs
 from orchestrator.collector import DigestCollector, StateCollector
 from orchestrator.procs import HostProc, describe_agents, exit_text, tail
-from recorder import reader
-from recorder.reader import continuation
 
 #: After a host's tokens vanish, wait this long for its stats or exit code
 #: before calling it dead (the stats and the tokens travel separately). A
@@ -1341,19 +1342,17 @@ class Swarm:
         """``result`` with the recorded rounds' states (and x(0)) read from our
         recording. It must hold every state the hosts published (their stats'
         ``sent``), and its states must give the digests' extremes bit for bit."""
-        from recorder import info, reader
-
         path = self.opts.record
         assert path is not None
         fix = "run with --no-record to take them from the hosts' digests"
         try:
             # The faults a host's death added are the run's too.
-            rec, stats = info.trajectory(reader.read(path), dataclasses.replace(self.p, faults=self.schedule))
+            rec, stats = trajectory(reader.read(path), dataclasses.replace(self.p, faults=self.schedule))
         except DbmcError as exc:
             raise SwarmFailed(f"the run's states cannot be read from {path} ({exc}); {fix}") from None
         published = self._published()  # rejoined hosts' dead incarnations included
         n, rounds = self.p.topo.n, result.rounds
-        if self.schedule:  # killed and frozen nodes publish nothing (info.trajectory's "missing" says so too)
+        if self.schedule:  # killed and frozen nodes publish nothing (trajectory's "missing" says so too)
             plan = PublishPlan(self.schedule, n, rounds)
             expected = sum(plan.count(k) for k in range(rounds + 1))
         else:

@@ -45,8 +45,8 @@ from dbmc import keys, wire
 from dbmc.errors import DbmcError
 from dbmc.messages import Event, Heard, MessageError, RunDescription, Stop, Truth, encode_heard
 from dbmc_io import files
+from dbmc_io import graph as graph_mod
 from net import batch, security
-from recorder import graph as graph_mod
 from recorder.live import Batch
 from recorder.mcaplog import McapLog
 from recorder.stream import LiveView, RerunStream, Sinks, has_display

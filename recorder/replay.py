@@ -31,7 +31,7 @@ from dbmc import keys, wire
 from dbmc.errors import DbmcError
 from dbmc.messages import MessageError, Truth
 from dbmc.scenario import RUN_ID
-from recorder import reader
+from dbmc_io import reader
 from recorder.feed import Publisher
 from recorder.mcaplog import McapLog
 from recorder.record import (

@@ -18,8 +18,7 @@ from hypothesis import strategies as st
 
 from dbmc import scenario, sizes, wire
 from dbmc.errors import DbmcError
-from dbmc_io import files
-from orchestrator import scenario_args
+from dbmc_io import files, scenario_args
 
 FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

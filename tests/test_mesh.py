@@ -29,7 +29,7 @@ from dbmc import keys
 from dbmc.messages import HostSlice
 from dbmc.simulate import Result, reference
 from dbmc_cli.main import build_parser
-from orchestrator import scenario_args
+from dbmc_io import scenario_args
 from tests import netns
 from tests.helpers import ENV, dbmc
 

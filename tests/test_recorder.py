@@ -35,9 +35,9 @@ import net
 from dbmc import scenario, summary
 from dbmc.simulate import reference
 from dbmc_cli.main import main as cli_main
-from recorder import reader
+from dbmc_io import reader
+from dbmc_io.layout import JsonDecoderFactory
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
-from recorder.mcaplog import JsonDecoderFactory
 from recorder.stream import rerun_cli
 from tests.helpers import dbmc
 
@@ -219,6 +219,7 @@ def test_info_from_the_summary_equals_info_from_every_state(recorded: dict[str, 
     """The fast path (summary section, metadata, recorder/rounds) gives what
     decoding every state gives, to the bit; per-round figures that cannot
     stand in for the states (here: a round short of one state) are refused."""
+    from dbmc_io import rebuild
     from recorder import info
 
     path = recorded["out"]
@@ -230,7 +231,7 @@ def test_info_from_the_summary_equals_info_from_every_state(recorded: dict[str, 
     assert rec is not None and not rec.decoded and rec.rounds is not None
     assert rec.rounds["count"] == [n] * (rounds + 1)
     rec.rounds["count"][7] -= 1
-    assert info.from_rounds(rec, info.prepared(rec)) == "some rounds lack states or have duplicates"
+    assert rebuild.from_rounds(rec, rebuild.prepared(rec)) == "some rounds lack states or have duplicates"
     r = dbmc("info", str(path), "--verify", "--json")
     assert r.returncode == 0 and json.loads(r.stdout) == json.loads(dbmc("info", str(path), "--json").stdout)
 

@@ -16,8 +16,8 @@ from mcap.reader import make_reader
 
 from dbmc import scenario, summary
 from dbmc.simulate import reference
+from dbmc_io.layout import JsonDecoderFactory
 from recorder.feed import reference_feed
-from recorder.mcaplog import JsonDecoderFactory
 from recorder.stream import rerun_cli
 from tests.helpers import dbmc
 

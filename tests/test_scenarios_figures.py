@@ -10,7 +10,7 @@ import pytest
 
 from dbmc import scenario
 from dbmc_cli.figures import SCENARIOS
-from orchestrator import scenario_args
+from dbmc_io import scenario_args
 from tests.helpers import dbmc
 
 FILES = sorted(SCENARIOS.glob("*.toml"))

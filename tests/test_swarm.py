@@ -25,7 +25,7 @@ from dbmc.messages import Digest
 from dbmc.scenario import Prepared
 from dbmc.simulate import Result, reference
 from dbmc_cli.main import build_parser
-from orchestrator import scenario_args
+from dbmc_io import scenario_args
 
 LAUNCH = [sys.executable, "-m", "dbmc_cli", "launch", "--no-record", "--no-progress"]
 

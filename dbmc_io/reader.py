@@ -14,8 +14,9 @@ decoding 3 million states takes a minute. Missing, empty, foreign (not MCAP) and
 
 ``read_set`` reads a recording with its continuations: a recorder restarted
 during the run (``dbmc launch --restart-recorder``) writes ``RUN.1.mcap``,
-``RUN.2.mcap``, ... (metadata ``part`` 1, 2, ...), read as one recording
-whose states are all of theirs and whose end is the last part's.
+``RUN.2.mcap``, ... (``dbmc_io.layout.continuation``; metadata ``part`` 1,
+2, ...), read as one recording whose states are all of theirs and whose end
+is the last part's.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ from tqdm import tqdm
 from dbmc.errors import DbmcError
 from dbmc.messages import MessageError, RunDescription
 from dbmc_io import files
-from recorder.mcaplog import META_COUNTS, META_RECORDING, relative
+from dbmc_io.layout import META_COUNTS, META_RECORDING, continuation, relative
 
 try:
     from zstandard import ZstdError
@@ -107,11 +108,6 @@ class Recording:
     @property
     def ids(self) -> list[str]:
         return list(self.describe.ids)
-
-
-def continuation(path: Path, part: int) -> Path:
-    """The ``part``-th continuation file of a recording: RUN.mcap -> RUN.<part>.mcap."""
-    return path if part == 0 else path.with_name(f"{path.stem}.{part}{path.suffix}")
 
 
 #: The per-state arrays of a ``Recording``.

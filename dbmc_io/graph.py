@@ -1,4 +1,4 @@
-"""The run's graph, from the topology the run description carries.
+"""The ``recorder/topology`` message of a recording, and the run's graph from it.
 
 The orchestrator's run description (``dbmc.messages.RunDescription``) holds
 the node ids, the undirected edges ``(i, j, weight)`` and the positions; the
@@ -12,7 +12,6 @@ from __future__ import annotations
 from typing import Any
 
 import networkx as nx
-import numpy as np
 
 from dbmc import graphs
 from dbmc.messages import RunDescription
@@ -32,7 +31,3 @@ def from_message(msg: dict[str, Any]) -> nx.Graph:
     ]
     pos = msg.get("positions")
     return graphs.build(ids, edges, None if pos is None else dict(zip(ids, map(tuple, pos), strict=True)))
-
-
-def edges_array(desc: RunDescription) -> np.ndarray:
-    return np.asarray(desc.edges, dtype=np.float64).reshape(-1, 3)

@@ -1,6 +1,8 @@
-"""Scenario options shared by ``dbmc simulate`` and ``dbmc launch``: a
-scenario file (or graph file) plus flags, every flag an override of one key
-of the scenario schema (``dbmc.scenario``)."""
+"""Scenario options of every command that runs or reads a scenario (``dbmc
+simulate``, ``analyze``, ``launch``, ``sweep``, ``figures`` and the orchestrator
+program ``python -m orchestrator``): a scenario file (or graph file) plus
+flags, every flag an override of one key of the scenario schema
+(``dbmc.scenario``), loaded, checked against the machine's memory and prepared."""
 
 from __future__ import annotations
 
