@@ -21,6 +21,8 @@ trusted readers; what they may *write* is what the rules restrict.
 
 from __future__ import annotations
 
+import os
+import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +30,6 @@ from typing import Any
 
 from dbmc import keys
 from dbmc.errors import DbmcError
-from dbmc_io import files
 
 #: Every message kind Zenoh's access control knows (zenoh 1.x).
 ALL = [
@@ -67,11 +68,36 @@ class Secure:
         """Itself, if its three files can be read; else a DbmcError naming the file and the fix."""
         fix = f"run dbmc certs {self.dir} (--hosts must list {self.role!r} if it is a host)"
         for path in (self.ca, self.cert, self.key):
-            files.check_input(path, "certificate file", fix)
+            problem = _unusable(path)
+            if problem:
+                raise DbmcError(f"{path}: {problem}; {fix}")
         return self
 
     def for_role(self, role: str) -> Secure:
         return Secure(self.dir, role).check()
+
+
+def _unusable(path: Path) -> str | None:
+    """Why Zenoh could not read ``path`` as a certificate file (its own error
+    names no file), or None: the file is opened as Zenoh will open it, without
+    blocking (a FIFO in its place must not hang the process)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        return "no such file"
+    except PermissionError:
+        return "cannot read the certificate file (permission denied)"
+    except OSError as exc:
+        return f"cannot read the certificate file ({exc.strerror})"
+    try:
+        st = os.fstat(fd)
+    finally:
+        os.close(fd)
+    if stat.S_ISDIR(st.st_mode):
+        return "is a folder, not a certificate file"
+    if not stat.S_ISREG(st.st_mode):
+        return "is not a regular file (a certificate file must be one)"
+    return "the certificate file is empty" if st.st_size == 0 else None
 
 
 def of(directory: Path | None, role: str) -> Secure | None:
