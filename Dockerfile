@@ -5,6 +5,7 @@ COPY pyproject.toml README.md ./
 COPY dbmc ./dbmc
 COPY dbmc_io ./dbmc_io
 COPY dbmc_cli ./dbmc_cli
+COPY experiments ./experiments
 COPY net ./net
 COPY agent ./agent
 COPY orchestrator ./orchestrator

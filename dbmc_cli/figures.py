@@ -1,25 +1,20 @@
-"""``dbmc figures``: every scenario of ``scenarios/`` run, one PNG per figure
-of the paper, and ``report.md`` / ``report.json`` with the numbers behind them."""
+"""``dbmc figures``: every scenario of ``scenarios/`` run (``experiments.figures``),
+one PNG per figure of the paper, and ``report.md`` / ``report.json`` with the
+numbers behind them."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from dbmc import faults, summary
-from dbmc.errors import DbmcError
-from dbmc.scenario import Prepared
-from dbmc.simulate import Result, reference
 from dbmc_cli import report
-from dbmc_io import files, scenario_args
-
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+from dbmc_io import files
+from experiments import figures
+from experiments.figures import SCENARIOS
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -62,60 +57,18 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
-def runner_for(name: str, out: Path, force: bool = False) -> Callable[[Prepared], Result]:
-    """The reference simulator, or a real swarm (``dbmc launch``) that also
-    records ``<out>/<scenario>.mcap``."""
-    if name == "simulate":
-        return reference
-    from orchestrator.swarm import Options, Swarm
-
-    def swarm(p: Prepared) -> Result:
-        if p.faults and p.scenario.run.clock != "lockstep":
-            raise DbmcError(faults.NO_REALTIME)
-        run_id = p.scenario.run.run_id
-        opts = Options(
-            run=run_id,
-            procs=scenario_args.procs_of(p.scenario),
-            record=out / f"{p.scenario.name}.mcap",
-            recorder_args=["--force"] if force else [],
-        )
-        outcome = Swarm(p, opts).run()
-        if outcome.result is None or outcome.reason != "done":
-            raise DbmcError(f"swarm run {outcome.reason}: {outcome.error}")
-        return outcome.result
-
-    return swarm
-
-
-def scenario_files(folder: Path, only: list[str]) -> list[Path]:
-    if not folder.is_dir():
-        raise DbmcError(f"--scenarios {folder}: no such folder")
-    found = sorted(folder.glob("*.toml"))
-    if only:
-        known = {f.stem for f in found}
-        missing = [o for o in only if o not in known]
-        if missing:
-            raise DbmcError(
-                f"--only {', '.join(missing)}: no such scenario in {folder}; have {', '.join(sorted(known))}"
-            )
-        found = [f for f in found if f.stem in only]
-    if not found:
-        raise DbmcError(f"{folder} holds no scenario (.toml) files")
-    return found
-
-
 def run(args: argparse.Namespace) -> int:
-    scenarios = scenario_files(args.scenarios, args.only)
+    scenarios = figures.scenario_files(args.scenarios, args.only)
     names = ["report.json", "report.md"] + [f"{f.stem}.png" for f in scenarios]
     if args.runner == "swarm":
         names += [f"{f.stem}.{ext}" for f in scenarios for ext in ("mcap", "rrd")]
     files.check_output_dir(args.out, "--out", names, args.force)
-    run_one = runner_for(args.runner, args.out, args.force)
+    run_one = figures.runner_for(args.runner, args.out, args.force)
     rows: list[dict[str, Any]] = []
     with tqdm(scenarios, unit="scenario", desc="figures", disable=args.no_progress or None) as bar:
         for f in bar:
             bar.set_postfix_str(f.stem)
-            rows.append(run_scenario(f, args, run_one))
+            rows.append(figures.run_scenario(f, args.set, run_one, args.out, report.plot))
     write_reports(args.out, rows, args.runner)
     failed = [r for r in rows if r["status"] != "ok"]
     print(
@@ -126,25 +79,6 @@ def run(args: argparse.Namespace) -> int:
         why = r.get("error") or ", ".join(c["name"] for c in r["checks"] if c["passed"] is False)
         print(f"  {r['scenario']}: {r['status']}: {why}")
     return 1 if failed else 0
-
-
-def run_scenario(
-    path: Path, args: argparse.Namespace, run_one: Callable[[Prepared], Result]
-) -> dict[str, Any]:
-    ns = argparse.Namespace(target=str(path), set=args.set)
-    t0 = time.perf_counter()
-    try:
-        p = scenario_args.load(ns)
-        res = run_one(p)
-        s = summary.summary(p, res)
-        report.plot(args.out / f"{path.stem}.png", p, res, s)
-    except DbmcError as exc:
-        return {"scenario": path.stem, "status": "error", "error": str(exc)}
-    s["figure"] = f"{path.stem}.png"
-    s["wall_seconds"] = time.perf_counter() - t0
-    s["status"] = "ok" if s["checks_failed"] == 0 else "checks failed"
-    s["scenario"] = path.stem
-    return s
 
 
 def _f(v: Any, digits: int = 4) -> str:

@@ -1,6 +1,6 @@
 """``dbmc sweep``: one scenario, one key varied, over many seeded graphs, in
-parallel; a table and a plot of the measured settle time and steady error
-against the varied value and against the theorem's bound."""
+parallel (``experiments.sweep``); a table and a plot of the measured settle
+time and steady error against the varied value and against the theorem's bound."""
 
 from __future__ import annotations
 
@@ -8,16 +8,15 @@ import argparse
 import json
 import math
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
-from dbmc import scenario, sizes, summary
+from dbmc import scenario
 from dbmc.errors import DbmcError
-from dbmc.simulate import reference
 from dbmc_io import files, scenario_args
+from experiments import sweep
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -48,54 +47,16 @@ def parse_vary(text: str) -> tuple[str, list[str]]:
     return key.strip(), vals
 
 
-def one_run(data: dict[str, Any], key: str, value: str, seed: int) -> dict[str, Any]:
-    d = json.loads(json.dumps(data))
-    scenario.override(d, f"{key}={value}")
-    d["seed"] = int(d.get("seed", 0)) + seed
-    d.setdefault("graph", {})["seed"] = int(d["graph"].get("seed", 1)) + seed
-    sc = scenario.from_dict(d)
-    p = scenario_args.prepare_checked(sc, None)
-    s = summary.summary(p, reference(p))
-    return {
-        "value": value,
-        "seed": seed,
-        "diameter": s["diameter"],
-        "settle_time": s["settle_time"],
-        "settle_bound": s["settle_bound"],
-        "band": s["band"],
-        "steady_max_abs_error": s["segments"][0]["steady_max_abs_error"],
-        "u_inf": s["u_inf"],
-        "graph_kind": sc.graph.kind,
-        "checks_failed": s["checks_failed"],
-        "failed_checks": [c["name"] for c in s["checks"] if c["passed"] is False],
-    }
-
-
 def run(args: argparse.Namespace) -> int:
     key, values = parse_vary(args.vary)
     if args.seeds < 1:
         raise DbmcError(f"--seeds {args.seeds} must be >= 1")
     if args.out is not None:
         files.check_output_dir(args.out, "--out", ["sweep.json", "sweep.png"], args.force)
-    data, base = scenario_args.scenario_data(args)
-    if base is not None and data.get("graph", {}).get("kind") == "file":
-        data["graph"]["path"] = str((base / data["graph"]["path"]).resolve())
-    for v in values:  # fail fast, before any process starts, on a bad key or value
-        d = json.loads(json.dumps(data))
-        scenario.override(d, f"{key}={v}")
-        sizes.check_scenario_graph(scenario.from_dict(d), files.machine_memory())
-    jobs = [(v, s) for v in values for s in range(args.seeds)]
-    rows: list[dict[str, Any]] = []
-    with (
-        ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool,
-        tqdm(total=len(jobs), unit="run", desc="sweep", disable=args.no_progress or None) as bar,
-    ):
-        futures = [pool.submit(one_run, data, key, v, s) for v, s in jobs]
-        for f in as_completed(futures):
-            rows.append(f.result())
-            bar.update()
-    order = {v: i for i, v in enumerate(values)}
-    rows.sort(key=lambda r: (order[r["value"]], r["seed"]))
+    data = sweep.checked(*scenario_args.scenario_data(args), key, values)
+    total = len(values) * args.seeds
+    with tqdm(total=total, unit="run", desc="sweep", disable=args.no_progress or None) as bar:
+        rows = sweep.run(data, key, values, args.seeds, args.jobs, bar.update)
     print_table(key, rows)
     print_failures(key, rows)
     if args.out:
@@ -104,19 +65,6 @@ def run(args: argparse.Namespace) -> int:
         plot(args.out / "sweep.png", key, values, rows)
         print(f"  table and plot: {args.out / 'sweep.json'}, {args.out / 'sweep.png'}")
     return 1 if any(r["checks_failed"] for r in rows) else 0
-
-
-def _mean(xs: list[float | None]) -> float | None:
-    vals = [x for x in xs if x is not None]
-    return sum(vals) / len(vals) if vals and len(vals) == len(xs) else None
-
-
-def _span(xs: list[float | None]) -> tuple[float, float] | None:
-    """(smallest, largest): each seed is its own graph with its own D(G), so
-    the theorem's bound differs between runs of one value; a mean of them
-    would be the bound of no graph."""
-    vals = [x for x in xs if x is not None]
-    return (min(vals), max(vals)) if vals else None
 
 
 def _f(v: Any) -> str:
@@ -140,32 +88,13 @@ KEY_UNITS = {
 }
 
 
-def aggregate(values: list[str], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    out = []
-    for v in values:
-        rs = [r for r in rows if r["value"] == v]
-        out.append(
-            {
-                "value": v,
-                "runs": len(rs),
-                "settle_time": _mean([r["settle_time"] for r in rs]),
-                "settled": sum(r["settle_time"] is not None for r in rs),
-                "settle_bound": _span([r["settle_bound"] for r in rs]),
-                "steady": _mean([r["steady_max_abs_error"] for r in rs]),
-                "band": _span([r["band"] for r in rs]),
-                "failed": sum(r["checks_failed"] > 0 for r in rs),
-            }
-        )
-    return out
-
-
 def print_table(key: str, rows: list[dict[str, Any]]) -> None:
     values = list(dict.fromkeys(r["value"] for r in rows))
     print(
         f"  {key:>16} {'runs':>5} {'settled':>8} {'settle t':>10} {'bound':>10} "
         f"{'steady max|e|':>14} {'band':>17} {'failed':>7}"
     )
-    for a in aggregate(values, rows):
+    for a in sweep.aggregate(values, rows):
         print(
             f"  {a['value']:>16} {a['runs']:>5} {a['settled']:>8} {_f(a['settle_time']):>10} "
             f"{_f(a['settle_bound']):>10} {_f(a['steady']):>14} {_f(a['band']):>17} {a['failed']:>7}"
@@ -198,7 +127,7 @@ def plot(path: Path, key: str, values: list[str], rows: list[dict[str, Any]]) ->
     xs = [num(v) for v in values]
     categorical = any(math.isnan(x) for x in xs)
     pos = list(range(len(values))) if categorical else xs
-    agg = aggregate(values, rows)
+    agg = sweep.aggregate(values, rows)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     for r in rows:
         x = pos[values.index(r["value"])]

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from dbmc import scenario
-from dbmc_cli.figures import SCENARIOS
 from dbmc_io import scenario_args
+from experiments.figures import SCENARIOS
 from tests.helpers import dbmc
 
 FILES = sorted(SCENARIOS.glob("*.toml"))
@@ -124,9 +124,10 @@ def test_sweep_names_each_failed_run_and_its_checks(tmp_path: Path) -> None:
 
 def test_sweep_gives_the_bound_and_band_of_different_graphs_as_a_range() -> None:
     from dbmc_cli import sweep
+    from experiments.sweep import aggregate
 
     run = {"value": "0", "settle_time": 12.0, "steady_max_abs_error": 1e-14, "checks_failed": 0}
     rows = [{**run, "settle_bound": 52.0, "band": 0.013}, {**run, "settle_bound": 88.0, "band": 0.022}]
-    (agg,) = sweep.aggregate(["0"], rows)
+    (agg,) = aggregate(["0"], rows)
     assert agg["settle_bound"] == (52.0, 88.0) and agg["band"] == (0.013, 0.022)
     assert sweep._f(agg["settle_bound"]) == "52-88" and sweep._f((4.0, 4.0)) == "4"

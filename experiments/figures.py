@@ -1,0 +1,88 @@
+"""The runs behind ``dbmc figures``: every scenario of a folder run by the
+reference simulator or a real swarm, its summary and its figure."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from dbmc import faults, summary
+from dbmc.errors import DbmcError
+from dbmc.scenario import Prepared
+from dbmc.simulate import Result, reference
+from dbmc_io import scenario_args
+
+#: The paper's experiments as scenario files.
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+#: Draws a run's figure: (PNG path, scenario, result, summary).
+Draw = Callable[[Path, Prepared, Result, dict[str, Any]], None]
+
+
+def runner_for(name: str, out: Path, force: bool = False) -> Callable[[Prepared], Result]:
+    """The reference simulator, or a real swarm (``dbmc launch``) that also
+    records ``<out>/<scenario>.mcap``."""
+    if name == "simulate":
+        return reference
+    from orchestrator.swarm import Options, Swarm
+
+    def swarm(p: Prepared) -> Result:
+        if p.faults and p.scenario.run.clock != "lockstep":
+            raise DbmcError(faults.NO_REALTIME)
+        run_id = p.scenario.run.run_id
+        opts = Options(
+            run=run_id,
+            procs=scenario_args.procs_of(p.scenario),
+            record=out / f"{p.scenario.name}.mcap",
+            recorder_args=["--force"] if force else [],
+        )
+        outcome = Swarm(p, opts).run()
+        if outcome.result is None or outcome.reason != "done":
+            raise DbmcError(f"swarm run {outcome.reason}: {outcome.error}")
+        return outcome.result
+
+    return swarm
+
+
+def scenario_files(folder: Path, only: list[str]) -> list[Path]:
+    """The scenario files of ``folder``, sorted; with ``only``, those stems alone."""
+    if not folder.is_dir():
+        raise DbmcError(f"--scenarios {folder}: no such folder")
+    found = sorted(folder.glob("*.toml"))
+    if only:
+        known = {f.stem for f in found}
+        missing = [o for o in only if o not in known]
+        if missing:
+            raise DbmcError(
+                f"--only {', '.join(missing)}: no such scenario in {folder}; have {', '.join(sorted(known))}"
+            )
+        found = [f for f in found if f.stem in only]
+    if not found:
+        raise DbmcError(f"{folder} holds no scenario (.toml) files")
+    return found
+
+
+def run_scenario(
+    path: Path, overrides: list[str], run_one: Callable[[Prepared], Result], out: Path, draw: Draw
+) -> dict[str, Any]:
+    """The scenario at ``path`` with ``overrides`` (``KEY=VALUE``) run by
+    ``run_one``, its figure drawn to ``<out>/<stem>.png``: its summary with
+    the figure, the wall time and a status; a DbmcError of any step is the
+    scenario's status ``error``, so the other scenarios go on."""
+    ns = argparse.Namespace(target=str(path), set=overrides)
+    t0 = time.perf_counter()
+    try:
+        p = scenario_args.load(ns)
+        res = run_one(p)
+        s = summary.summary(p, res)
+        draw(out / f"{path.stem}.png", p, res, s)
+    except DbmcError as exc:
+        return {"scenario": path.stem, "status": "error", "error": str(exc)}
+    s["figure"] = f"{path.stem}.png"
+    s["wall_seconds"] = time.perf_counter() - t0
+    s["status"] = "ok" if s["checks_failed"] == 0 else "checks failed"
+    s["scenario"] = path.stem
+    return s
