@@ -35,8 +35,10 @@ demo: $(STAMP)
 		echo "look at them:  $(BIN)/dbmc view $(OUT)/demo.rrd --serve-web   (then open the URL it prints)"; \
 	fi
 
+# ruff, then the layout's import contracts ([tool.importlinter] in pyproject.toml).
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 test: $(STAMP) lint browser
 	$(BIN)/pytest -q
