@@ -46,8 +46,8 @@ from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
 from dbmc.messages import EventMessage, Heard, RunDescription, Stop, TruthMessage, encode_heard
 from dbmc_io import files
+from dbmc_io import graph as graph_mod
 from net import batch, security
-from recorder import graph as graph_mod
 from recorder.live import Batch
 from recorder.mcaplog import McapLog
 from recorder.stream import LiveView, RerunStream, Sinks, has_display

@@ -32,7 +32,7 @@ from dbmc.codec import MessageError
 from dbmc.errors import DbmcError
 from dbmc.messages import TruthMessage
 from dbmc.scenario import RUN_ID
-from recorder import reader
+from dbmc_io import reader
 from recorder.feed import Publisher
 from recorder.mcaplog import McapLog
 from recorder.record import (

@@ -30,7 +30,7 @@ from dbmc.messages import HostSlice
 from dbmc.result import Result
 from dbmc.simulate import reference
 from dbmc_cli.main import build_parser
-from orchestrator import scenario_args
+from dbmc_io import scenario_args
 from tests import netns
 from tests.helpers import ENV, dbmc
 

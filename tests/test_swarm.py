@@ -26,7 +26,7 @@ from dbmc.result import Result
 from dbmc.scenario import Prepared
 from dbmc.simulate import reference
 from dbmc_cli.main import build_parser
-from orchestrator import scenario_args
+from dbmc_io import scenario_args
 
 LAUNCH = [sys.executable, "-m", "dbmc_cli", "launch", "--no-record", "--no-progress"]
 
