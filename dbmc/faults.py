@@ -433,6 +433,12 @@ class FaultSchedule:
     def __bool__(self) -> bool:
         return bool(self.faults)
 
+    def with_faults(self, new: Sequence[Fault]) -> FaultSchedule:
+        """This schedule with ``new`` faults added (announced during a run: a
+        host's death, a rejoin), in round order; a new fault comes after the
+        ones already in its round."""
+        return FaultSchedule(tuple(sorted([*self.faults, *new], key=lambda f: f.round)), self.draw)
+
     def at(self, k: int) -> list[Fault]:
         """The faults of round k, in time order (O(1))."""
         return self._by_round.get(k, [])
