@@ -42,6 +42,7 @@ taken, are counted as ``superseded`` or ``duplicate``.
 from __future__ import annotations
 
 from collections import Counter
+from typing import Protocol
 
 import numpy as np
 
@@ -51,6 +52,34 @@ from dbmc.messages import Digest, MessageError
 from dbmc.rounds import RoundAssembler
 from dbmc.simulate import Trajectory
 from net import batch
+
+
+class Collector(Protocol):
+    """What the run loop asks of either collector."""
+
+    dropped: Counter[str]
+
+    @property
+    def next(self) -> int:
+        """The next round to hand to the trajectory."""
+        ...
+
+    @property
+    def done(self) -> bool:
+        """Every round of the run assembled."""
+        ...
+
+    def add_many(self, keys: list[str], payloads: list[bytes]) -> None:
+        """Messages as received, in order."""
+        ...
+
+    def counts(self) -> dict[str, int]:
+        """What was taken in, for the outcome."""
+        ...
+
+    def missing(self, ids: list[str]) -> str:
+        """What round ``next`` still waits for."""
+        ...
 
 
 class StateCollector:

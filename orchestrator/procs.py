@@ -3,7 +3,8 @@
 Each child runs in a session (process group) of its own, so a terminal's
 Ctrl-C reaches the orchestrator only, which stops the children in order; its
 stderr goes to a temporary file, whose last lines name what went wrong.
-``reap`` leaves nothing behind: SIGTERM, a moment, then SIGKILL to each group.
+``reap`` leaves nothing behind: SIGTERM, a moment, then SIGKILL to each group;
+a ``Spawner`` remembers every child it started, so none is missed.
 """
 
 from __future__ import annotations
@@ -13,11 +14,18 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
 from typing import IO
 
 import numpy as np
+
+
+class SwarmFailed(Exception):
+    """The run cannot go on: a host died, agents never came up, ..."""
 
 
 @dataclass
@@ -37,6 +45,45 @@ def spawn(args: list[str], err: IO[bytes]) -> subprocess.Popen[bytes]:
         stderr=err,
         start_new_session=True,
     )
+
+
+class Spawner:
+    """Starts the run's children; on leaving its ``with``, reaps every one
+    and closes their stderr files."""
+
+    def __init__(self, secure: Path | None, window: float) -> None:
+        """``secure``: passed on as ``--secure``; ``window``: how long a child
+        waits for a router that went away (``--router-window``)."""
+        self.secure, self._window = secure, window
+        self.children: list[subprocess.Popen[bytes]] = []
+        self._stack = contextlib.ExitStack()
+
+    def window(self) -> list[str]:
+        return ["--router-window", f"{self._window:g}"]
+
+    def spawn(self, args: list[str], what: str) -> tuple[subprocess.Popen[bytes], IO[bytes]]:
+        """``python -m ARGS`` (``--secure`` added), its stderr in a temporary file."""
+        err = self._tempfile(what)
+        if self.secure is not None:
+            args = [*args, "--secure", str(self.secure)]
+        proc = spawn(args, err)
+        self.children.append(proc)
+        return proc, err
+
+    def _tempfile(self, what: str) -> IO[bytes]:
+        # Closed on leaving the ``with``, after the children are reaped.
+        return self._stack.enter_context(tempfile.TemporaryFile(prefix=f"dbmc-{what}-"))
+
+    def __enter__(self) -> Spawner:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        try:
+            reap(self.children)
+        finally:
+            self._stack.close()
 
 
 def terminate(children: list[subprocess.Popen[bytes]]) -> None:

@@ -1,0 +1,71 @@
+"""A host's death during the run becomes faults, announced at once (``--on-host-failure continue``).
+
+What the death means is decided in the core (``dbmc.host_death``): its
+agents crash after the last round the router forwarded from each and are
+killed ``d_max + 2`` rounds later. Here the states still on their way are
+taken in first, the last rounds asked of the follow strategy, the faults
+added to the timeline and announced on ``event/crash`` and ``event/kill``
+(the live hosts apply them), and the death recorded for the outcome.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+from dbmc import host_death
+from orchestrator.control import POLL_S
+
+if TYPE_CHECKING:
+    from dbmc.scenario import Prepared
+    from orchestrator.control import ControlPlane
+    from orchestrator.follow import Follow
+    from orchestrator.hosts import Roster
+    from orchestrator.timeline import Timeline
+
+#: When a host died: take states in until none came for this long before
+#: reading the last round seen from each of its agents.
+DRAIN_S = 0.25
+
+
+class HostDeaths:
+    """Turns a host's death into a crash and a kill of its agents."""
+
+    def __init__(
+        self, p: Prepared, roster: Roster, follow: Follow, timeline: Timeline, control: ControlPlane
+    ) -> None:
+        self.p, self.roster, self.follow, self.timeline, self.control = p, roster, follow, timeline, control
+
+    def died(self, h: str, why: str, since: float) -> None:
+        """Host h is dead (``why``; seen dead at ``since``, monotonic): its
+        agents' faults join the schedule and are announced, the kill first
+        (until the crash arrives too, a host still waits for the dead agents,
+        so it cannot step past the kill round without it)."""
+        self._drain()  # the last rounds the dead host's agents sent, as every receiver got them
+        p, roster = self.p, self.roster
+        last = self.follow.last_rounds(h)
+        new = host_death.death_faults(p.topo.ids, last, p.links.d_max, p.scenario.run.dt)
+        schedule = self.timeline.add(new)
+        live = [h2 for h2 in roster.hosts if h2 != h and h2 not in roster.failures]
+        self.follow.after_death(h, last, schedule, live)
+        for f in new:
+            self.timeline.put(f)
+        roster.failures[h] = {
+            "host": h,
+            "why": why,
+            "agents": [p.topo.ids[i] for i in roster.hosts[h].agents],
+            "crash_rounds": host_death.crash_rounds(new),
+            "kill_round": host_death.kill_round(last, p.links.d_max),
+            "detect_s": time.monotonic() - since,  # from its tokens' loss (or its exit) to the announcement
+            "published": self.follow.dead_published(h),
+        }
+
+    def _drain(self) -> None:
+        """Every message already on its way in (a dead host's last ones
+        included): until none has come for DRAIN_S."""
+        quiet = time.monotonic()
+        while time.monotonic() - quiet < DRAIN_S:
+            if self.timeline.take(self.control.burst()):
+                quiet = time.monotonic()
+            else:
+                time.sleep(POLL_S)

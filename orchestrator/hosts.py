@@ -1,0 +1,170 @@
+"""The agent hosts as the run sees them: their processes, their agents' tokens, their stats, their deaths.
+
+A host is dead when it exits with an error, or its agents' tokens have been
+gone longer than the grace without its stats (the stats and the tokens travel
+separately); ``dbmc.host_death.verdict`` decides. With ``--on-host-failure
+continue`` a dead host is handed to ``on_death`` (its agents become faults),
+else the run fails naming it. What every host published is counted here too
+(``published``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dbmc.host_death import Verdict, verdict
+from dbmc.messages import HostStats, MessageError
+from dbmc.topology import split
+from orchestrator.procs import HostProc, Spawner, SwarmFailed, describe_agents, exit_text, tail, terminate
+
+if TYPE_CHECKING:
+    from dbmc.scenario import Prepared
+    from orchestrator.follow import Follow
+
+
+class Roster:
+    """The run's hosts (``h0`` .. ``h<P-1>``) and what is known of each."""
+
+    def __init__(self, p: Prepared, procs: int) -> None:
+        self.ids = p.topo.ids
+        self.hosts = {f"h{h}": HostProc(f"h{h}", agents) for h, agents in enumerate(split(p.topo, procs))}
+        self.host_of = {self.ids[i]: hp.host_id for hp in self.hosts.values() for i in hp.agents}
+        self.alive: set[str] = set()  # agents whose token is up
+        self.lost: dict[str, float] = {}  # host -> when its first token vanished
+        self.stats: dict[str, dict[str, Any]] = {}
+        self.malformed_stats = 0
+        self.failures: dict[str, dict[str, Any]] = {}  # dead host -> what was done about it
+        self.died_at: dict[str, float] = {}  # host -> when it was seen dead (monotonic)
+        self.dead_published: dict[str, int] = {}  # rejoined host -> states of its dead incarnations
+
+    def agents(self) -> dict[str, np.ndarray]:
+        """Host -> the node indices of its agents (its slice order)."""
+        return {h: hp.agents for h, hp in self.hosts.items()}
+
+    def live(self) -> list[str]:
+        """The hosts not dead, in order."""
+        return [h for h in self.hosts if h not in self.failures]
+
+    def all_up(self, h: str) -> bool:
+        """Every agent of host h shows its token."""
+        return all(self.ids[i] in self.alive for i in self.hosts[h].agents)
+
+    # -- what the control plane heard ---------------------------------------
+    def up(self, name: str) -> None:
+        self.alive.add(name)
+        host = self.host_of.get(name)
+        if host is not None and self.all_up(host):
+            self.lost.pop(host, None)
+
+    def down(self, name: str, counted: bool) -> None:
+        """Agent ``name``'s token vanished; ``counted``: not with the router
+        (an agent's token lost with a ``connect`` router is no host dying)."""
+        self.alive.discard(name)
+        host = self.host_of.get(name)
+        if host is not None and counted:
+            self.lost.setdefault(host, time.monotonic())
+
+    def take_stats(self, host: str, data: bytes) -> None:
+        try:
+            self.stats[host] = HostStats.decode(data).to_obj()
+        except MessageError:
+            self.malformed_stats += 1
+
+    def router_back(self, now: float) -> None:
+        """The router is back: the agents whose tokens went with it have the
+        grace from now to show them again."""
+        for h in self.hosts:
+            self.lost.pop(h, None)
+        for nid in self.ids:
+            if nid not in self.alive:
+                self.lost.setdefault(self.host_of[nid], now)
+
+    # -- processes ------------------------------------------------------------
+    def spawn(self, h: str, spawner: Spawner, endpoint: str, run: str, rejoin: bool = False) -> None:
+        """Start host h's process (``--rejoin``: a dead host's new one)."""
+        hp = self.hosts[h]
+        cmd = ["agent", "--connect", endpoint, "--run", run, "--host", h, *(["--rejoin"] if rejoin else [])]
+        hp.proc, hp.stderr = spawner.spawn(cmd + spawner.window(), f"{h}-rejoin" if rejoin else h)
+
+    def check(
+        self, started: bool, grace: float, keep_going: bool, on_death: Callable[[str, str, float], None]
+    ) -> None:
+        """Fail, naming the host, if one died (exit code, or its tokens gone
+        without its stats); with ``keep_going`` during the run, hand it to
+        ``on_death`` (host, why, when it was seen dead) instead."""
+        now = time.monotonic()
+        for h, hp in self.hosts.items():
+            if h in self.failures:
+                continue
+            code = None if hp.proc is None else hp.proc.poll()
+            since = self.lost.get(h)
+            lost_for = None if since is None else now - since
+            v = verdict(code, h in self.stats, lost_for, started, grace, keep_going)
+            if v is Verdict.DIED:
+                failed = code is not None and code != 0 and h not in self.stats
+                why = exit_text(code) if failed and code is not None else "lost its agents' liveliness tokens"
+                self.died_at[h] = now if since is None else min(since, now)
+                on_death(h, why, self.died_at[h])
+            elif v is Verdict.EXITED and code is not None:
+                raise SwarmFailed(
+                    f"agent host {h} ({describe_agents(self.ids, hp.agents)}) {exit_text(code)} "
+                    f"{'during the run' if started else 'before its agents were up'}; last lines of its "
+                    f"stderr:\n{tail(hp.stderr)}"
+                )
+            elif v is Verdict.VANISHED:
+                raise SwarmFailed(
+                    f"agent host {h} ({describe_agents(self.ids, hp.agents)}) lost its agents' "
+                    f"liveliness tokens during the run and sent no stats"
+                )
+
+    def missing(self, timeout: float, key: str) -> str:
+        """The agents not up within ``timeout`` (their token on ``key``), by host."""
+        missing = [nid for nid in self.ids if nid not in self.alive]
+        by_host: dict[str, list[str]] = {}
+        for nid in missing:
+            by_host.setdefault(self.host_of[nid], []).append(nid)
+        lines = "\n".join(
+            f"    host {h}: {len(v)} agent(s): {', '.join(v[:10])}{' ...' if len(v) > 10 else ''}"
+            for h, v in by_host.items()
+        )
+        return (
+            f"{len(missing)} of {len(self.ids)} agents did not come up within {timeout:g} s "
+            f"(--startup-timeout); no liveliness token on {key} for:\n{lines}"
+        )
+
+    def finished(self) -> bool:
+        """Every host sent its stats or its process ended."""
+        return all(
+            h in self.stats or (hp.proc is not None and hp.proc.poll() is not None)
+            for h, hp in self.hosts.items()
+        )
+
+    def all_gone(self) -> bool:
+        """Every live host without stats has ended (none is on its way)."""
+        gone = [hp for h, hp in self.hosts.items() if h not in self.stats and h not in self.failures]
+        return all(hp.proc is not None and hp.proc.poll() is not None for hp in gone)
+
+    def terminate(self) -> None:
+        terminate([hp.proc for hp in self.hosts.values() if hp.proc is not None])
+
+    def wait(self, timeout: float) -> None:
+        """The hosts leave on ctrl/stop; any still there after ``timeout`` is reaped."""
+        deadline = time.monotonic() + timeout
+        for hp in self.hosts.values():
+            if hp.proc is not None:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    hp.proc.wait(max(0.0, deadline - time.monotonic()))
+
+    def published(self, follow: Follow) -> int:
+        """States the hosts sent: their stats, and for a host that sent none
+        what was seen of it (``Follow.unreported``); a host that rejoined adds
+        its dead incarnations' to its live one's stats."""
+        sent = sum(int(s["sent"]) for s in self.stats.values())
+        sent += sum(n for h, n in self.dead_published.items() if h in self.stats)
+        return sent + sum(follow.unreported(h) for h in self.hosts if h not in self.stats)

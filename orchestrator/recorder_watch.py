@@ -1,0 +1,254 @@
+"""The recorder watched like a host (its process, its token), and what it wrote counted.
+
+Gone during the run, the run fails naming it and the states lost, unless
+``recorder_optional`` (noted); ``restart_recorder`` starts a new one on the
+continuation file ``RUN.<n>.mcap``. Our own recorder's token gone while its
+process runs is a stall (the router cut off a reader that stopped) or its
+link's loss: it comes back by itself, and once it has finished, fewer states
+recorded than published fails the run naming the recorder, the counts and
+its cuts (``failed``).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from collections.abc import Callable
+from typing import IO, TYPE_CHECKING
+
+import net
+from dbmc import keys
+from orchestrator import procs, recording
+from orchestrator.procs import Spawner, SwarmFailed, exit_text, tail
+
+if TYPE_CHECKING:
+    from orchestrator.control import ControlPlane
+    from orchestrator.follow import Follow
+    from orchestrator.router import RouterWatch
+    from orchestrator.swarm import Options
+
+
+class RecorderWatch:
+    """Our recorder (or an external one, by its token) during and after the run."""
+
+    def __init__(
+        self,
+        opts: Options,
+        spawner: Spawner,
+        control: ControlPlane,
+        follow: Follow,
+        router: RouterWatch,
+        notes: list[str],
+        grace: float,
+    ) -> None:
+        self.opts, self.spawner, self.control, self.follow = opts, spawner, control, follow
+        self.router, self.notes, self.grace = router, notes, grace
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.err: IO[bytes] | None = None
+        self.part = 0  # the continuation it writes
+        self.up = False  # its token is up
+        self.lost_at: float | None = None  # when our recorder was seen gone
+        self.watched = True
+        self.lapses: list[tuple[int, float]] = []  # (round, seconds) our recorder's token was away
+        self.down: tuple[int, float] | None = None  # (round, when) it went, while away
+        self.shown = False  # this recorder process's token was up
+
+    @property
+    def wanted(self) -> bool:
+        return self.opts.record is not None or self.opts.external_recorder
+
+    def start(self, pump: Callable[[float], None]) -> None:
+        """Ours started, and either one's token waited for (``pump``: the control plane's)."""
+        o = self.opts
+        if not self.wanted:
+            return
+        if o.record is not None:
+            self._spawn(o.recorder_args)
+        deadline = time.monotonic() + o.startup_timeout
+        while not self.up:
+            if self.proc is not None and self.proc.poll() is not None:
+                raise SwarmFailed(
+                    f"the recorder {exit_text(self.proc.returncode)} before the run started; "
+                    f"last lines of its stderr:\n{tail(self.err)}"
+                )
+            if time.monotonic() > deadline:
+                raise SwarmFailed(
+                    f"no recorder token on {keys.recorder_alive(o.run)} within "
+                    f"{o.startup_timeout:g} s (--startup-timeout); run with --no-record to go without"
+                )
+            pump(0.1)
+
+    def _spawn(self, extra: list[str]) -> None:
+        assert self.opts.record is not None
+        out = recording.parts(self.opts.record, self.part)[-1]
+        cmd = ["recorder", "--connect", self.control.endpoint, "--run", self.opts.run, "--out", str(out)]
+        cmd += ["--part", str(self.part), *self.spawner.window()]
+        self.proc, self.err = self.spawner.spawn(cmd + extra, f"recorder{self.part}")
+
+    def check(self, now: float) -> None:
+        """The recorder lost (its process ended, or its token vanished while
+        the router is there): fail naming it and the states lost, go on
+        without it (``recorder_optional``) or start a new one (``restart_recorder``).
+        Our own recorder's token gone while its process runs is a stall (or
+        a cut link, ``token``): it reconnects by itself, and its states are
+        judged when it has finished (``failed``)."""
+        o = self.opts
+        if not self.watched or not self.wanted or self.router.away:
+            return
+        exited = self.proc is not None and self.proc.poll() is not None
+        if self.up and not exited:
+            self.lost_at = None
+            return
+        if not exited and self.down is not None:
+            return
+        if self.lost_at is None:
+            self.lost_at = now
+        if not exited and now - self.lost_at < self.grace:
+            return
+        if o.restart_recorder and o.record is not None:
+            if exited and self.proc is not None:
+                self.part += 1
+                self.notes.append(
+                    f"recorder {exit_text(self.proc.returncode)} at round {self.follow.collector.next}; "
+                    f"restarted on {recording.parts(o.record, self.part)[-1]}"
+                )
+                writer = o.recorder_args.index("--writer") if "--writer" in o.recorder_args else None
+                keep = [] if writer is None else o.recorder_args[writer : writer + 2]
+                self._spawn(["--no-rerun", "--force", *keep])
+                self.lost_at, self.down, self.shown = now, None, False
+            elif now - self.lost_at > o.startup_timeout:
+                raise SwarmFailed(
+                    f"the restarted recorder showed no token on {keys.recorder_alive(o.run)} within "
+                    f"{o.startup_timeout:g} s; last lines of its stderr:\n{tail(self.err)}"
+                )
+            return
+        what = self._gone_text(exited)
+        if o.recorder_optional:
+            self.watched = False
+            self.notes.append(f"{what}; the run went on without it (--recorder-optional)")
+            return
+        raise SwarmFailed(f"{what}; run with --recorder-optional to go on without it, or --restart-recorder")
+
+    def token(self, up: bool) -> None:
+        """The recorder's token went or came. Ours during the run: a lapse is
+        a stall (the router cuts off a reader that stopped for
+        ``net.ROUTER_BLOCK_CLOSE_US``) or its link's loss, and what was sent
+        meanwhile is not in the file. Up after ctrl/stop went out (back from a
+        cut, or a restarted one just started), it missed that: sent again, so
+        it finishes now rather than when reaped. A token that goes before this
+        process showed its own is a killed predecessor's."""
+        self.up = up
+        if self.proc is None:
+            return
+        shown, self.shown = self.shown, self.shown or up
+        if self.control.t0 is None:
+            return
+        now = time.monotonic()
+        if not up:
+            if self.down is None and shown and self.proc.poll() is None:
+                self.down = (self.follow.collector.next, now)
+            return
+        if self.down is not None:
+            k, since = self.down
+            self.lapses.append((k, now - since))
+            self.down = None
+        self.control.stop_again()
+
+    def _lapse_text(self) -> str:
+        """Our recorder's token lapses, for the messages about its states."""
+        cuts = [f"at round {k} (back after {s:.2f} s)" for k, s in self.lapses]
+        if self.down is not None and self.proc is not None and self.proc.poll() is None:
+            cuts.append(f"at round {self.down[0]} (not back)")
+        if not cuts:
+            return ""
+        shown = ", ".join(cuts[:3])
+        more = f" and {len(cuts) - 3} more" if len(cuts) > 3 else ""
+        return (
+            f"; its link to the router was cut {shown}{more}: it stalled (the router cuts off a "
+            f"reader that stops for {net.ROUTER_BLOCK_CLOSE_US / 1e6:g} s), or the router went away"
+        )
+
+    def _gone_text(self, exited: bool) -> str:
+        how = exit_text(self.proc.returncode) if exited and self.proc else "lost its token"
+        name = f"the recorder ({self.opts.record})" if self.opts.record else "the external recorder"
+        text = f"{name} {how} during the run, at round {self.follow.collector.next}"
+        recorded = self.recorded()
+        seen = self.follow.states_seen()  # followed from digests: states not seen here
+        if recorded is not None and seen is not None:
+            text += f"; {max(0, seen - recorded)} of the {seen} states published so far are not in the file"
+        return text
+
+    def recorded(self) -> int | None:
+        """States in our recording and its continuations so far (None: not ours)."""
+        if self.opts.record is None:
+            return None
+        return recording.states_in(self.opts.record, self.part)
+
+    def recordings(self) -> list[str]:
+        """Our recording and its continuations (none: not ours)."""
+        if self.opts.record is None:
+            return []
+        return [str(f) for f in recording.parts(self.opts.record, self.part)]
+
+    # -- after the run -------------------------------------------------------
+    def wait(self, pump: Callable[[float], None], timeout: float = 60.0) -> None:
+        """Until our recorder exits (or ``timeout``), still watching its token
+        (``token``: ctrl/stop again for one that missed it)."""
+        if self.proc is None:
+            return
+        deadline = time.monotonic() + timeout
+        while self.proc.poll() is None and time.monotonic() < deadline:
+            pump(0.1)
+
+    def output(self) -> str:
+        """The recorder's own report (its stderr), once it has exited."""
+        if self.proc is None or self.proc.poll() is None:
+            return ""
+        return procs.output(self.err)
+
+    def failed(self, published: int, outages: int) -> bool:
+        """Our recorder ended badly or lost states (a stall), with nothing to
+        excuse it: not ``recorder_optional``, no router outage (``outages``),
+        no restart."""
+        if self.proc is None:
+            return False
+        if self.opts.recorder_optional or not self.watched:
+            self._note_shortfall(published)
+            return False
+        if self.proc.poll() != 0:
+            return True
+        recorded = self.recorded()
+        if recorded is None or recorded >= published:
+            return False
+        if outages or self.opts.restart_recorder:
+            # What was sent while the router (or the recorder) was away is
+            # gone for good, and not the recorder's doing: counted, not fatal.
+            lost = published - recorded
+            self.notes.append(f"{lost} of the {published} states published are not in the recording")
+            return False
+        return True
+
+    def _note_shortfall(self, published: int) -> None:
+        """``recorder_optional``: the states our recording lacks, noted, not fatal."""
+        recorded = self.recorded()
+        if recorded is not None and recorded < published:
+            self.notes.append(
+                f"the recorder ({self.opts.record}) holds {recorded} of the {published} states "
+                f"published ({published - recorded} lost){self._lapse_text()}; "
+                f"the run went on (--recorder-optional)"
+            )
+
+    def failure(self, published: int) -> str:
+        """Why the run failed for the recorder (``failed``)."""
+        assert self.proc is not None
+        recorded = self.recorded() or 0
+        name = f"the recorder ({self.opts.record})"
+        code = self.proc.poll()
+        unfinished = "had not finished 60 s after ctrl/stop"
+        how = exit_text(code) if code else "finished" if code == 0 else unfinished
+        return (
+            f"{name} {how} with {recorded} of the {published} states published "
+            f"({max(0, published - recorded)} lost){self._lapse_text()}; "
+            f"run with --recorder-optional to accept that; "
+            f"its report:\n{tail(self.err, 4)}"
+        )
