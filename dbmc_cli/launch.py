@@ -14,7 +14,7 @@ from dbmc_cli import report, simulate
 from dbmc_io import files
 from orchestrator import program, scenario_args
 from orchestrator.swarm import Outcome
-from recorder.record import foxglove_address
+from recorder.options import foxglove_address
 from recorder.stream import has_display
 from recorder.writer import WRITERS
 

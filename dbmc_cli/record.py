@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from recorder import record
+from recorder import options, record
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -15,7 +15,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         description="Subscribe to dbmc/<run>/**, write every message to an MCAP file and stream the "
         "errors to rerun (an .rrd by default without a display). Finishes on ctrl/stop, SIGINT or SIGTERM.",
     )
-    record.add_arguments(p)
+    options.add_arguments(p)
     return p
 
 

@@ -1,7 +1,10 @@
 """The recorder: every message of a run into an MCAP file, the error curves
 live to rerun (and to Foxglove with ``--foxglove``), and the tools on recordings.
 
-- ``record``: the recording process (``python -m recorder``, ``dbmc record``)
+- ``record``: the recording process (``python -m recorder``, ``dbmc record``): its loop over
+  ``options`` (the command line), ``ingest`` (each message checked, written, handed to the
+  live view; ``summaries``: the per-round counts and the recent rounds ``recorder/heard``
+  answers from), ``watch`` (the orchestrator's token) and ``foxglove_server``
 - ``mcaplog``: the MCAP layout (topics, JSON schemas, times, metadata), defined once
 - ``writer``: the two MCAP writers (foxglove-sdk's native one, the ``mcap`` package's)
 - ``live``: rounds assembled from states, errors against the truth in force

@@ -33,17 +33,17 @@ from dbmc.messages import MessageError, Truth
 from dbmc.scenario import RUN_ID
 from recorder import reader
 from recorder.feed import Publisher
+from recorder.foxglove_server import start_foxglove
+from recorder.ingest import log_errors
 from recorder.mcaplog import McapLog
-from recorder.record import (
+from recorder.options import (
     add_foxglove_argument,
     add_rerun_arguments,
     check_outputs,
     foxglove_address,
-    log_errors,
-    open_session,
     sinks_from,
-    start_foxglove,
 )
+from recorder.record import open_session
 from recorder.stream import LiveView, RerunStream, Sinks
 
 

@@ -312,7 +312,7 @@ def test_recorder_optional_the_run_goes_on(tmp_path: Path, swarm_procs: list, ro
 #: Rounds the swarm goes on while the recorder is stopped: past every queue
 #: between the router and it (its 4096-sample channel and two socket buffers,
 #: about 250 rounds of this swarm), so states are lost for sure, and more than
-#: the recorder's far-ahead bound (``recorder.record.AHEAD``) beyond the last
+#: the recorder's far-ahead bound (``recorder.ingest.AHEAD``) beyond the last
 #: round it had, so it must know to take the states that come after the cut.
 STALL_ROUNDS = 1200
 

@@ -541,8 +541,8 @@ def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path,
     before any truth, rounds out of order, a malformed and a foreign message; with
     either writer, each writing the publish time it documents."""
     from dbmc import keys
+    from recorder.ingest import Recorder
     from recorder.mcaplog import McapLog
-    from recorder.record import Recorder
     from recorder.stream import LiveView
 
     p = prepared(n=30, duration=1.0, change=0.5)
@@ -768,8 +768,8 @@ def test_far_ahead_states_are_taken_only_just_after_the_link_came_back(tmp_path:
     by the orchestrator watch), by the first state after it; a state far
     ahead at any other time is refused."""
     from dbmc import keys, wire
+    from recorder.ingest import AHEAD, RESYNC_S, Recorder
     from recorder.mcaplog import McapLog
-    from recorder.record import AHEAD, RESYNC_S, Recorder
     from recorder.stream import LiveView
 
     p = prepared(n=3, duration=30.0, change=None)
@@ -810,9 +810,10 @@ def test_recorder_heard_gives_each_agents_last_round_count_and_recent_states(
     states from the round asked among the last ``HEARD`` rounds, in order."""
     from dbmc import keys
     from dbmc.messages import decode_heard
+    from recorder.ingest import Recorder
     from recorder.mcaplog import McapLog
-    from recorder.record import HEARD, Recorder
     from recorder.stream import LiveView
+    from recorder.summaries import HEARD
 
     p = prepared(n=12, duration=2.0, change=None)
     feed = reference_feed(p, "hr")

@@ -201,7 +201,7 @@ def test_a_flood_of_states_that_cannot_belong_to_the_run_is_refused_and_bounded(
     recorded run: the states are those published, the error rows one a round,
     and the file grows by a bounded amount whatever the flood."""
     from recorder.feed import Publisher, reference_feed
-    from recorder.record import REJECT_CAP
+    from recorder.ingest import REJECT_CAP
     from tests.test_recorder import ENV
     from tests.test_recorder import prepared as rec_prepared
 
