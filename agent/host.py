@@ -27,27 +27,27 @@
    (``agent.agents.AgentSet``: the kernel, the inbox ring, both clocks) from
    the states received over Zenoh, in ``lockstep`` or ``realtime``.
    After each round, if its slice asks for digests, the round goes into the
-   host's digest (``agent.digest``), published on ``host/<H>/digest`` every
-   ``DIGEST_ROUNDS`` rounds, ``DIGEST_S`` seconds, and at the last round:
-   the orchestrator then follows the run from these, not from the states
-   (``orchestrator.collector`` says when). The queryable
+   host's digest (``agent.digests``, over ``agent.digester``), published on
+   ``host/<H>/digest`` every ``DIGEST_ROUNDS`` rounds, ``DIGEST_S`` seconds,
+   and at the last round: the orchestrator then follows the run from these,
+   not from the states (``orchestrator.collector`` says when). The queryable
    ``host/<H>/digests`` answers lost digests again; a new digest truth on
    ``ctrl/truth/<H>`` (a host's death) is taken at once and the rounds it
-   changes are digested again (``agent.digest``).
+   changes are digested again.
 4. At the end, on ``ctrl/stop``, SIGTERM/SIGINT, or when the orchestrator's
    liveliness token vanishes (for ``ORCHESTRATOR_GRACE_S`` while the router
    is there; a router that went away may come back within
    ``--router-window``, and a lockstep host holds, then sends its last
-   rounds again): publish the host's stats on ``host/<H>/stats`` and exit.
-   A ctrl message that does not parse
+   rounds again: ``agent.outage``): publish the host's stats on
+   ``host/<H>/stats`` and exit. A ctrl message that does not parse
    (``dbmc.messages``) is dropped and counted (``malformed_ctrl``); one
    that parses but is not stamped by the orchestrator (``net.sent_by``:
    the session that answered the config query) is ignored and counted
    (``dropped["foreign_ctrl"]``).
 
-Zenoh callbacks only file samples into one queue; this thread does the rest
-in batches (``net.batch``), so a slow step pushes back on the router
-instead of racing it. The state callbacks run directly on the thread that
+Zenoh callbacks only file samples into one queue (``agent.inbox``); this
+thread does the rest in batches (``net.batch``), so a slow step pushes back
+on the router instead of racing it. The state callbacks run directly on the thread that
 delivers the sample (``indirect=False``): the own agents' states inside
 ``put`` on this thread, the others' on Zenoh's receive thread. zenoh-python's
 default hands every sample to a Python thread of the subscriber's own, and
@@ -62,7 +62,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import queue
 import resource
 import signal
 import sys
@@ -70,95 +69,32 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import zenoh
 
 import net
 from agent.agents import AgentSet
-from agent.digest import Digester
+from agent.digests import Digests
+from agent.inbox import Code, Inbox
+from agent.options import add_arguments
+from agent.outage import RESEND_S, Outages
+from agent.rejoin import Holds, fetch_rejoin
 from dbmc import faults, keys
 from dbmc.errors import DbmcError
-from dbmc.messages import (
-    REJOIN_LATER,
-    Claim,
-    DigestTruth,
-    Event,
-    Held,
-    HostSlice,
-    HostStats,
-    MessageError,
-    Rejoin,
-    Start,
-    Stop,
-)
+from dbmc.messages import Claim, DigestTruth, Event, HostSlice, HostStats, MessageError, Start, Stop
 from dbmc.runconfig import HostConfig
 from net import security
 
-#: Queue codes below zero are control items; codes >= 0 are sender columns.
-START, STOP, SIGNAL, GONE, STRANGER, EVENT = -1, -2, -3, -4, -5, -6
-#: Control messages and events not stamped by the orchestrator (``net.sent_by``).
-FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT = -7, -8, -9
-#: The orchestrator's token back, the recorder's up or gone.
-BACK, RECORDER_UP, RECORDER_DOWN = -10, -11, -12
-#: A query on host/<H>/hold waits in ``Host.holds``.
-HOLD = -15
-#: The digests' truth after a host's death (``ctrl/truth/<H>``), the orchestrator's or a stranger's.
-DIGEST_TRUTH, FOREIGN_TRUTH = -13, -14
-
-#: The orchestrator's token gone this long while the router is there: the
-#: orchestrator is gone (its token and the router's may come back apart).
-ORCHESTRATOR_GRACE_S = 1.5
-#: After a router outage, a lockstep host stuck this long sends its last rounds again.
-RESEND_S = 1.0
-#: After a router outage, once the orchestrator is back, wait this long at
-#: most for a recorder that was there before (it reconnects apart).
-RECORDER_BACK_S = 3.0
-
 #: After its last round a host waits this long at most for ctrl/stop.
 LINGER_S = 30.0
-#: A digest goes out after this many rounds, or this many seconds, at most.
-DIGEST_ROUNDS = 32
-DIGEST_S = 0.05
 
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    net.add_connect_arguments(p)
-    p.add_argument("--run", default="demo", help="run id (default demo)")
-    p.add_argument(
-        "--host",
-        required=True,
-        metavar="H",
-        help="host id given by the orchestrator, e.g. h0; auto: claim a free one (launch --external-hosts)",
-    )
-    p.add_argument(
-        "--rejoin",
-        action="store_true",
-        help="a new process for host H, which the orchestrator declared dead: rejoin the run (its "
-        "agents restart at a round the orchestrator picks; lockstep only)",
-    )
-    p.add_argument(
-        "--config-timeout",
-        type=float,
-        default=30.0,
-        metavar="S",
-        help="wait this long for the router and this host's config (default 30)",
-    )
-    p.add_argument(
-        "--start-timeout",
-        type=float,
-        default=300.0,
-        metavar="S",
-        help="wait this long for ctrl/start once the agents are up (default 300)",
-    )
-
-
-def direct(callback: Any) -> Any:
-    """A callback run on the delivering thread; it must only enqueue. (A
-    zenoh-python without ``indirect`` gets the plain callback.)"""
-    try:
-        return zenoh.handlers.Callback(callback, indirect=False)
-    except TypeError:
-        return callback
+#: How a control message not stamped by the orchestrator is parsed, to count it as
+#: foreign (well-formed) or malformed.
+FOREIGN: dict[Code, Callable[[HostConfig, bytes], object]] = {
+    Code.FOREIGN_START: lambda cfg, data: Start.decode(data),
+    Code.FOREIGN_STOP: lambda cfg, data: Stop.decode(data),
+    Code.FOREIGN_EVENT: lambda cfg, data: Event.decode(data),
+    Code.FOREIGN_TRUTH: lambda cfg, data: DigestTruth.decode(data, len(cfg.ids)),
+}
 
 
 class Stopped(Exception):
@@ -170,8 +106,9 @@ class Stopped(Exception):
 
 
 class Host:
-    """The Zenoh side of one host's agents: declarations, callbacks that only
-    enqueue, and the loop that feeds the inbox to the ``AgentSet``."""
+    """The Zenoh side of one host's agents: declarations, and the loop that
+    feeds the inbox to the ``AgentSet``. ``rejoin_round``: a rejoining host's
+    restart round (its agents enter it at once)."""
 
     def __init__(
         self,
@@ -181,23 +118,19 @@ class Host:
         cfg: HostConfig,
         orchestrator: str | None,
         router_window: float = net.ROUTER_WINDOW_S,
+        rejoin_round: int | None = None,
     ) -> None:
         self.session, self.run, self.host_id, self.cfg = session, run, host_id, cfg
-        self.orchestrator = orchestrator  # its session id: who answered the config query
-        self.router_window = router_window
-        self.orchestrator_gone: float | None = None  # when its token vanished
-        self.router_back: float | None = None  # when the router was seen again since
-        self.outages = 0  # router outages lived through
-        self.in_outage = False
-        self.recovering = False  # lockstep holds until the others are back, then resends
-        self.back_at = 0.0  # when the orchestrator's token came back
-        self.recorder_up: bool | None = None  # None: no recorder seen
         self.agents = AgentSet(cfg)
-        self.digester = Digester(cfg, host_id)
-        self.digest_pub: Any = None
-        self._digest_at = 0.0  # when the last digest went out (monotonic)
-        self.col_of = {keys.state(run, s): c for c, s in enumerate(cfg.senders)}
-        self.inbox: queue.SimpleQueue[tuple[int, bytes]] = queue.SimpleQueue()
+        self.rejoin_round = rejoin_round
+        self.restarted = False  # rejoining: the orchestrator announced that restart
+        if rejoin_round is not None:
+            self.agents.begin_at(rejoin_round)  # before the subscribers: states arrive for round R on
+        self.digests = Digests(cfg, host_id, rejoin_round or 0)  # a rejoin's digests start at R too
+        # orchestrator: its session id, who answered the config query.
+        self.inbox = Inbox({keys.state(run, s): c for c, s in enumerate(cfg.senders)}, orchestrator)
+        self.holds = Holds(run, host_id, self.inbox)
+        self.outages = Outages(session, cfg.clock == "lockstep", router_window)
         self.malformed_ctrl = 0  # ctrl/start and ctrl/stop messages that did not parse
         self.foreign_ctrl = 0  # well-formed ones the orchestrator did not send
         self.start: Start | None = None
@@ -205,243 +138,107 @@ class Host:
         self.puts: list[tuple[int, Any]] = []
         self.stats_pub: Any = None
         self.cpu_start = time.process_time()  # reset on ctrl/start: stats count the run's CPU
-        self.holds: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
-        self.held = False  # a rejoin's barrier: no step until the restart (or a release)
-        self.rejoin_round: int | None = None  # rejoining: the round its agents restart at
-        self.restarted = False  # rejoining: the orchestrator announced that restart
 
-    # -- Zenoh side: callbacks only enqueue -----------------------------------
     def declare(self) -> list[Any]:
         """Publishers, subscribers and tokens; returns what must stay alive."""
         s, run = self.session, self.run
         pubs = [s.declare_publisher(keys.state(run, nid), **net.RELIABLE) for nid in self.cfg.ids]
         held: list[Any] = list(pubs)
         self.puts = [(int(i), pubs[i].put) for i in self.agents.publish_order()]
-        # Own agents' states by local delivery, the other senders' one key each:
-        # the router forwards to this host only the states it needs.
-        local = zenoh.Locality.SESSION_LOCAL
-        held.append(s.declare_subscriber(keys.states(run), direct(self._on_state), allowed_origin=local))
-        own = set(self.cfg.ids)
-        for c, sender in enumerate(self.cfg.senders):
-            if sender not in own:
-                held.append(
-                    s.declare_subscriber(
-                        keys.state(run, sender),
-                        direct(self._on_remote(c)),
-                        allowed_origin=zenoh.Locality.REMOTE,
-                    )
-                )
-        held.append(s.declare_subscriber(keys.ctrl(run, "start"), self._on_ctrl(START, FOREIGN_START)))
-        held.append(s.declare_subscriber(keys.ctrl(run, "stop"), self._on_ctrl(STOP, FOREIGN_STOP)))
-        held.append(s.declare_subscriber(keys.events(run), self._on_ctrl(EVENT, FOREIGN_EVENT)))
-        held.append(
-            s.liveliness().declare_subscriber(
-                keys.ctrl(run, "orchestrator"), self._on_orchestrator, history=True
-            )
-        )
-        held.append(
-            s.liveliness().declare_subscriber(keys.recorder_alive(run), self._on_recorder, history=True)
-        )
+        held += self.inbox.subscribe(s, run, self.cfg)
         self.stats_pub = s.declare_publisher(keys.host(run, self.host_id, "stats"), **net.RELIABLE)
-        self.digest_pub = s.declare_publisher(keys.host(run, self.host_id, "digest"), **net.RELIABLE)
-        held += [self.stats_pub, self.digest_pub]
-        held.append(s.declare_queryable(keys.hold(run, self.host_id), self._on_hold))
-        if self.cfg.digests:
-            held += self._declare_digests()
+        held.append(self.stats_pub)
+        held += self.digests.declare(s, run, self.inbox)
+        held.append(self.holds.declare(s))
         # Tokens last: once the orchestrator sees them, everything above is in place.
         held.extend(s.liveliness().declare_token(keys.alive(run, nid)) for nid in self.cfg.ids)
         return held
 
-    def _declare_digests(self) -> list[Any]:
-        """The digests' side channels: the orchestrator's new truth after a
-        host's death, and the queryable that answers lost digests again."""
-        s, run, h = self.session, self.run, self.host_id
-        return [
-            s.declare_subscriber(keys.digest_truth(run, h), self._on_ctrl(DIGEST_TRUTH, FOREIGN_TRUTH)),
-            s.declare_queryable(keys.host(run, h, "digests"), self._on_digests_query),
-        ]
-
-    def _on_digests_query(self, query: zenoh.Query) -> None:
-        """``host/<H>/digests?from=K[;to=L]``: rounds K .. L − 1 digested again
-        (``Digester.since``; thread-safe), or an error naming what is kept."""
-        try:
-            first = int(query.parameters.get("from") or "")
-            to = query.parameters.get("to")
-            d = self.digester.since(first, None if to is None else int(to))
-        except ValueError:
-            query.reply_err("give from=K (and to=L), rounds as integers")
-            return
-        if d is None:
-            query.reply_err(f"host {self.host_id} keeps no digest of round {first} (digested up to "
-                            f"{self.digester.next - 1}, the last {self.digester.history} rounds)")
-        else:
-            query.reply(query.key_expr, d.encode())
-
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        col = self.col_of.get(str(sample.key_expr), STRANGER)
-        self.inbox.put((col, sample.payload.to_bytes() if col >= 0 else b""))
-
-    def _on_remote(self, col: int) -> Any:
-        return lambda sample: self.inbox.put((col, sample.payload.to_bytes()))
-
-    def _on_ctrl(self, code: int, foreign: int) -> Any:
-        def on(sample: zenoh.Sample) -> None:
-            ours = net.sent_by(sample, self.orchestrator)
-            self.inbox.put((code if ours else foreign, sample.payload.to_bytes()))
-
-        return on
-
-    def _on_hold(self, query: zenoh.Query) -> None:
-        self.holds.put(query)
-        self.inbox.put((HOLD, b""))
-
-    def _on_orchestrator(self, sample: zenoh.Sample) -> None:
-        self.inbox.put((GONE if sample.kind == zenoh.SampleKind.DELETE else BACK, b""))
-
-    def _on_recorder(self, sample: zenoh.Sample) -> None:
-        self.inbox.put((RECORDER_UP if sample.kind == zenoh.SampleKind.PUT else RECORDER_DOWN, b""))
-
-    def on_signal(self, signum: int, frame: Any) -> None:
-        self.inbox.put((SIGNAL, b""))
-
     # -- the inbox ----------------------------------------------------------
     def pump(self, timeout: float | None) -> None:
         """Handle what has arrived, waiting up to ``timeout`` s for the first item."""
-        q, agents = self.inbox, self.agents
+        agents = self.agents
         cols: list[int] = []
         datas: list[bytes] = []
-        try:
-            code, data = q.get(timeout=timeout) if timeout is None or timeout > 0 else q.get_nowait()
-            while True:
-                if code >= 0:
-                    cols.append(code)
-                    datas.append(data)
-                elif code == STRANGER:
-                    agents.stranger()
-                else:
-                    agents.take(cols, datas)
-                    cols, datas = [], []
-                    self._handle(code, data)
-                code, data = q.get_nowait()
-        except queue.Empty:
-            pass
+        for code, data in self.inbox.drain(timeout):
+            if code >= 0:
+                cols.append(code)
+                datas.append(data)
+            elif code == Code.STRANGER:
+                agents.stranger()
+            else:
+                agents.take(cols, datas)
+                cols, datas = [], []
+                self._handle(Code(code), data)
         agents.take(cols, datas)
-        self._check_orchestrator()
+        reason = self.outages.check()
+        if reason is not None:
+            raise Stopped(reason)
 
-    def _check_orchestrator(self) -> None:
-        """Leave once the orchestrator is gone: its token vanished and the
-        router is there (for ``ORCHESTRATOR_GRACE_S``), or the router went
-        away and did not come back within the window."""
-        since = self.orchestrator_gone
-        if since is None:
-            return
-        now = time.monotonic()
-        if net.router_connected(self.session):
-            if self.router_back is None:
-                self.router_back = now
-            if now - self.router_back > ORCHESTRATOR_GRACE_S:
-                raise Stopped("the orchestrator is gone")
-            return
-        self._check_router()
-        self.router_back = None  # the grace starts once the router is back
-        if now - since >= self.router_window:
-            raise Stopped(
-                "the orchestrator is gone"
-                if self.router_window == 0
-                else f"the router went away and was not back within {self.router_window:g} s "
-                f"(--router-window)"
-            )
-
-    def _check_router(self) -> None:
-        """Note a router outage (once per outage), even one that ends before
-        the next check: after it, lockstep holds and sends its rounds again."""
-        if self.in_outage or net.router_connected(self.session):
-            return
-        self.in_outage = True
-        self.outages += 1
-        self.recovering = self.cfg.clock == "lockstep"
-        self.router_back = None
-
-    def _handle(self, code: int, data: bytes) -> None:
-        if code in (FOREIGN_START, FOREIGN_STOP, FOREIGN_EVENT, FOREIGN_TRUTH):
+    def _handle(self, code: Code, data: bytes) -> None:
+        if code in FOREIGN:
             try:
-                if code == FOREIGN_TRUTH:
-                    DigestTruth.decode(data, len(self.cfg.ids))
-                else:
-                    {FOREIGN_START: Start, FOREIGN_STOP: Stop, FOREIGN_EVENT: Event}[code].decode(data)
+                FOREIGN[code](self.cfg, data)
             except MessageError:
                 self.malformed_ctrl += 1
                 return
             self.foreign_ctrl += 1
-        elif code == DIGEST_TRUTH:
-            self._retruth(data)
-        elif code == START:
+        elif code == Code.DIGEST_TRUTH:
+            if not self.digests.retruth(data):
+                self.malformed_ctrl += 1
+        elif code == Code.START:
             try:
                 self.start = Start.decode(data)
             except MessageError:
                 self.malformed_ctrl += 1
-        elif code == STOP:
+        elif code == Code.STOP:
             try:
                 self.stop_msg = Stop.decode(data)
             except MessageError:
                 self.malformed_ctrl += 1
                 return
             raise Stopped("stopped by the orchestrator")
-        elif code == EVENT:
-            try:
-                ev = Event.decode(data)
-                fault = ev.fields.get("fault")
-                spec = None if fault is None else faults.from_entry(f"event/{ev.kind}", fault)
-            except DbmcError:
-                self.malformed_ctrl += 1
-                return
-            if spec is not None:
-                new = self.agents.announce(spec, ev.round)
-                if spec.kind == "restart":
-                    # A rejoin's restart releases the hold; a scheduled one announced
-                    # as it took effect (known already) does not.
-                    self.held = self.held and not new
-                    self.restarted |= ev.round == self.rejoin_round
-        elif code == HOLD:
-            self._answer_holds()
-        elif code == SIGNAL:
+        elif code == Code.EVENT:
+            self._event(data)
+        elif code == Code.HOLD:
+            # Between steps, so the round is the one this host holds at.
+            self.foreign_ctrl += self.holds.answer(self.agents.k)
+        elif code == Code.SIGNAL:
             raise Stopped("interrupted")
-        elif code == GONE:
-            if self.orchestrator_gone is None:
-                self.orchestrator_gone = time.monotonic()
-                self.router_back = None
-            self._check_router()
-        elif code == BACK:
-            self.orchestrator_gone = self.router_back = None
-            self.in_outage = False
-            self.back_at = time.monotonic()
-        elif code in (RECORDER_UP, RECORDER_DOWN):
-            self.recorder_up = code == RECORDER_UP
+        elif code == Code.GONE:
+            self.outages.gone()
+        elif code == Code.BACK:
+            self.outages.back()
+        elif code in (Code.RECORDER_UP, Code.RECORDER_DOWN):
+            self.outages.recorder_up = code == Code.RECORDER_UP
 
-    def _answer_holds(self) -> None:
-        """Queries on host/<H>/hold, answered here (between steps, so the
-        round is the one this host holds at): the orchestrator's hold or
-        release; anyone else's is refused and counted."""
-        while True:
-            try:
-                query = self.holds.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                if not net.sent_by(query, self.orchestrator):
-                    self.foreign_ctrl += 1
-                    query.reply_err(f"host {self.host_id}: only the run's orchestrator may hold it")
-                    continue
-                self.held = "release" not in query.parameters
-                query.reply(keys.hold(self.run, self.host_id), Held(self.host_id, self.agents.k).encode())
-            finally:
-                query.drop()  # the final reply now, not when the object is collected
+    def _event(self, data: bytes) -> None:
+        """An event of the run: a fault announced (a dead host's agents crash
+        and are killed; a restart, a rejoin's among them) goes to the agents."""
+        try:
+            ev = Event.decode(data)
+            fault = ev.fields.get("fault")
+            spec = None if fault is None else faults.from_entry(f"event/{ev.kind}", fault)
+        except DbmcError:
+            self.malformed_ctrl += 1
+            return
+        if spec is not None:
+            new = self.agents.announce(spec, ev.round)
+            if spec.kind == "restart":
+                self.holds.restart(new)
+                self.restarted |= ev.round == self.rejoin_round
 
     # -- the loop -----------------------------------------------------------
     def wait_start(self, timeout: float) -> Start:
         self._wait(lambda: self.start is not None, timeout, f"ctrl/start on {keys.ctrl(self.run, 'start')}")
         assert self.start is not None
         return self.start
+
+    def wait_restart(self, timeout: float) -> None:
+        """Rejoining: pump until the orchestrator announced this host's restart."""
+        key = keys.event(self.run, "restart")
+        what = f"event/restart of its agents at round {self.rejoin_round} on {key}"
+        self._wait(lambda: self.restarted, timeout, what)
 
     def _wait(self, done: Callable[[], bool], timeout: float, what: str) -> None:
         """Pump until ``done()``; after ``timeout`` an error naming ``what`` did not come."""
@@ -453,90 +250,24 @@ class Host:
             self.pump(min(left, 1.0))
         self.cpu_start = time.process_time()
 
-    def digest(self, k_from: int, held: np.ndarray | None) -> None:
-        """Rounds k_from .. agents.k into the digest (those before agents.k
-        with ``held``, the states last published), sent if the burst is due."""
-        if not self.cfg.digests:
-            return  # the orchestrator follows the states (orchestrator.collector)
-        agents, dg = self.agents, self.digester
-        if held is not None:
-            for k in range(k_from, agents.k):
-                dg.add(k, held)
-        dg.add(agents.k, agents.x)
-        now = time.monotonic()
-        if dg.pending >= DIGEST_ROUNDS or now - self._digest_at >= DIGEST_S or agents.k == self.cfg.rounds:
-            msg = dg.take()
-            if msg is not None:
-                self.digest_pub.put(msg.encode())
-            self._digest_at = now
-
-    def _retruth(self, data: bytes) -> None:
-        """A host's death changed the digests' truth from a round on: the
-        burst so far goes out as it was, then every round from that one on
-        again under the new truth (``Digester.retruth``)."""
-        try:
-            dt = DigestTruth.decode(data, len(self.cfg.ids))
-        except MessageError:
-            self.malformed_ctrl += 1
-            return
-        if dt.host != self.host_id or dt.version <= self.digester.version:
-            return
-        dg = self.digester
-        before = dg.take()
-        if before is not None:
-            self.digest_pub.put(before.encode())
-        dg.retruth(dt.version, dt.round, dt.truths)
-        again = dg.take()
-        if again is not None:
-            self.digest_pub.put(again.encode())
-        self._digest_at = time.monotonic()
-
-    def wait_restart(self, timeout: float) -> None:
-        """Rejoining: pump until the orchestrator announced this host's restart."""
-        key = keys.event(self.run, "restart")
-        what = f"event/restart of its agents at round {self.rejoin_round} on {key}"
-        self._wait(lambda: self.restarted, timeout, what)
-
     def run_lockstep(self, begun: bool = False) -> None:
         """Step to the last round; ``begun``: the agents already entered
         their first round (a rejoin: ``AgentSet.begin_at``)."""
-        agents, rounds = self.agents, self.cfg.rounds
+        agents, rounds, out = self.agents, self.cfg.rounds, self.outages
         if not begun:
             agents.begin()
         agents.publish(self.puts)
-        self.digest(agents.k, None)
+        self.digests.add(agents, agents.k, None)
         while agents.k < rounds:
             stuck = time.monotonic()
-            while self.recovering or self.held or not agents.ready():
+            while out.recovering or self.holds.held or not agents.ready():
                 self.pump(RESEND_S / 4)
-                self._recover()
-                stuck = self._resend_if_stuck(stuck)
+                out.recover(agents, self.puts)
+                stuck = out.resend_if_stuck(agents, self.puts, stuck)
             agents.step_lockstep()
             agents.publish(self.puts)
-            self.digest(agents.k, None)
+            self.digests.add(agents, agents.k, None)
             self.pump(0)
-
-    def _recover(self) -> None:
-        """Lockstep after a router outage: once the orchestrator is back (and
-        a recorder that was there, or ``RECORDER_BACK_S`` later), every round
-        kept is sent again: what the router held for a slow subscriber went
-        with it. Until then the host does not step."""
-        if not self.recovering or self.orchestrator_gone is not None or not self.back_at:
-            return
-        if self.recorder_up is False and time.monotonic() - self.back_at < RECORDER_BACK_S:
-            return
-        self.recovering = False
-        self.agents.republish(self.puts)
-
-    def _resend_if_stuck(self, since: float) -> float:
-        """After a router outage, the last rounds again every ``RESEND_S`` s
-        that this host is stuck (their first copies may have been lost); returns
-        when it was last done."""
-        now = time.monotonic()
-        if self.outages and self.cfg.clock == "lockstep" and now - since >= RESEND_S:
-            self.agents.republish(self.puts, self.agents.d_max + 2)
-            return now
-        return since
 
     def run_realtime(self, t0: float) -> None:
         """Tick every Δ/speed wall seconds from t0; a tick late by more than a
@@ -546,13 +277,13 @@ class Host:
         agents.begin()
         self._sleep_until(t0)
         agents.publish(self.puts)
-        self.digest(0, None)
+        self.digests.add(agents, 0, None)
         while agents.k < cfg.rounds:
             self._sleep_until(t0 + (agents.k + 1) * period)
             k_from, held = agents.k + 1, agents.x.copy()
             agents.step_realtime(int((time.time() - t0) / period))
             agents.publish(self.puts)
-            self.digest(k_from, held)
+            self.digests.add(agents, k_from, held)
 
     def _sleep_until(self, wall: float) -> None:
         while True:
@@ -572,8 +303,8 @@ class Host:
         with contextlib.suppress(Stopped):
             while time.monotonic() < deadline:
                 self.pump(min(RESEND_S / 4, deadline - time.monotonic()))
-                self._recover()
-                stuck = self._resend_if_stuck(stuck)
+                self.outages.recover(self.agents, self.puts)
+                stuck = self.outages.resend_if_stuck(self.agents, self.puts, stuck)
 
     def stats(self, reason: str, wall: float) -> HostStats:
         a = self.agents
@@ -622,28 +353,6 @@ def claim_host(session: zenoh.Session, run: str, timeout: float) -> str:
     )
 
 
-def fetch_rejoin(session: zenoh.Session, run: str, host_id: str, timeout: float) -> tuple[Rejoin, str | None]:
-    """The orchestrator's answer to this host's rejoin, and its session id.
-    A refusal that may pass (``REJOIN_LATER``: its death not yet seen, its
-    kill not yet in effect) is asked again until ``timeout``; any other is a
-    ``DbmcError`` with the orchestrator's reason."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return net.fetch_from(
-                session,
-                keys.rejoin_selector(run, host_id),
-                Rejoin.decode,
-                max(0.1, deadline - time.monotonic()),
-                f"host {host_id}: no answer to its rejoin",
-                "is dbmc launch running this run?",
-            )
-        except DbmcError as exc:
-            if not str(exc).endswith(REJOIN_LATER) or time.monotonic() > deadline:
-                raise
-        time.sleep(0.2)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m agent", description=__doc__.split("\n\n")[0])
     add_arguments(p)
@@ -672,14 +381,10 @@ def run(args: argparse.Namespace) -> int:
         else:
             piece, orchestrator = fetch_config(session, args.run, args.host, args.config_timeout)
         cfg = HostConfig.from_slice(piece)
-        host = Host(session, args.run, args.host, cfg, orchestrator, args.router_window)
-        cfg = host.cfg
-        if rejoin is not None:
-            host.rejoin_round = rejoin.round
-            host.agents.begin_at(rejoin.round)  # before the subscribers: states arrive for round R on
-            host.digester = Digester(cfg, host.host_id, rejoin.round)  # its digests start at R too
+        rejoin_round = None if rejoin is None else rejoin.round
+        host = Host(session, args.run, args.host, cfg, orchestrator, args.router_window, rejoin_round)
         for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, host.on_signal)
+            signal.signal(signum, host.inbox.on_signal)
         held = host.declare()
         reason = "done"
         try:
@@ -695,7 +400,7 @@ def run(args: argparse.Namespace) -> int:
         except Stopped as stop:
             reason = stop.reason
         host.stats_pub.put(host.stats(reason, time.monotonic() - t_begin).encode())
-        if host.orchestrator_gone is None:  # no one left to wait for otherwise
+        if not host.outages.orchestrator_gone:  # no one left to wait for otherwise
             host.linger(LINGER_S)
         for entity in reversed(held):
             entity.undeclare()

@@ -1,7 +1,7 @@
 """The per-round aggregates of a group of agents that a digest carries, and
 the truth they are taken against, free of any transport.
 
-A host digests its agents (``agent.digest``); the orchestrator digests the
+A host digests its agents (``agent.digester``); the orchestrator digests the
 rounds a dead host's digests did not cover from the recorder's states
 (``orchestrator.collector``). Both go through ``aggregate``, and the truth
 rows come from ``truth_rows``, which steps a ``dbmc.simulate.Trajectory``

@@ -1010,7 +1010,7 @@ class DigestTruth:
     truths (``TruthSlice``) from that round on (the first at ``round``; the
     earlier ones stand) under version ``version``. The host digests again,
     under it, every round from ``round`` it has already digested
-    (``agent.digest``)."""
+    (``agent.digester``)."""
 
     host: str
     version: int

@@ -125,9 +125,9 @@ def run_items(
         items.append(
             Item(f"{procs} agent host processes", procs * HOST_BASE + nodes * AGENT, "run.procs / graph size")
         )
-        # The hosts' digest history (agent.digest.history: 256 to 2,048 rounds,
+        # The hosts' digest history (agent.digester.history: 256 to 2,048 rounds,
         # at most 32 MB a host) and the recorder's recent rounds per agent for a
-        # dead host's (recorder.record.HEARD: 128 rounds, 16 B each).
+        # dead host's (recorder.summaries.HEARD: 128 rounds, 16 B each).
         history = min(2048 * nodes * 8, max(256 * nodes * 8, procs * (32 << 20)))
         items.append(
             Item("digest history and the recorder's recent rounds", history + 128 * 16 * nodes, "graph size")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from agent import host
+from agent import host, options
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -15,7 +15,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         description="Join a Zenoh router, fetch this host's slice of the run config from the "
         "orchestrator, and run its agents until the run ends.",
     )
-    host.add_arguments(p)
+    options.add_arguments(p)
     return p
 
 

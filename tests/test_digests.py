@@ -1,4 +1,4 @@
-"""Digests (``agent.digest``) combined by the orchestrator's collector
+"""Digests (``agent.digester``) combined by the orchestrator's collector
 (``orchestrator.collector``) give the reference simulator's trajectory bit
 for bit, whatever the interleaving of the hosts' digests; what a collector
 must not believe is dropped and counted."""
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.digest import Digester
+from agent.digester import Digester
 from dbmc import keys, runconfig, scenario
 from dbmc.messages import Digest, HostSlice
 from dbmc.runconfig import HostConfig
@@ -263,8 +263,8 @@ def test_a_lost_digest_is_asked_for_again_and_nothing_is_lost() -> None:
 def test_the_recorder_keeps_the_rounds_a_dead_hosts_digests_can_miss() -> None:
     """``recorder/heard`` must hold what a dead host's digests did not cover:
     the burst under way and the one lost with its link."""
-    from agent.host import DIGEST_ROUNDS
-    from recorder.record import HEARD
+    from agent.digests import DIGEST_ROUNDS
+    from recorder.summaries import HEARD
 
     assert HEARD >= 2 * DIGEST_ROUNDS
 

@@ -17,9 +17,9 @@ import psutil
 import pytest
 import yaml
 
-from agent import host as agent_host
+from agent import options as agent_options
 from dbmc_cli.main import build_parser
-from recorder import record as recorder_record
+from recorder import options as recorder_options
 from tests.test_swarm import LINE, finish, start, write
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -167,14 +167,14 @@ def test_docker_compose_commands_use_real_flags() -> None:
     procs = raw["orchestrator"]["command"]
     assert raw["agent"]["scale"] == procs[procs.index("--procs") + 1]  # one variable sets both
     host_parser = argparse.ArgumentParser()
-    agent_host.add_arguments(host_parser)
+    agent_options.add_arguments(host_parser)
     cmd = agent["command"]
     assert cmd[:3] == ["python", "-m", "agent"]
     h = parse_with(host_parser, cmd[3:])
     assert h.connect == [endpoint] and h.run == args.run_id and h.host == "auto"
 
     rec_parser = argparse.ArgumentParser()
-    recorder_record.add_arguments(rec_parser)
+    recorder_options.add_arguments(rec_parser)
     cmd = services["recorder"]["command"]
     assert cmd[:3] == ["python", "-m", "recorder"]
     rec = parse_with(rec_parser, cmd[3:])

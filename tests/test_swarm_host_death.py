@@ -20,7 +20,7 @@ import numpy as np
 import psutil
 
 import net
-from agent.host import DIGEST_ROUNDS
+from agent.digests import DIGEST_ROUNDS
 from dbmc import keys, wire
 from tests.test_swarm import finish
 

@@ -101,7 +101,7 @@ class Digester:
             if k < self.next - self.history:
                 raise DbmcError(
                     f"host {self.host_id}: a host's death changed the truth from round {k}, but this "
-                    f"host keeps rounds from {self.next - self.history} only (agent.digest.history)"
+                    f"host keeps rounds from {self.next - self.history} only (agent.digester.history)"
                 )
             self._slices = (*(t for t in self._slices if t.round < k), *truths)
             self.truths = Truths.of(self._slices, len(self.cfg.ids))
