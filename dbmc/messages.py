@@ -444,7 +444,7 @@ class DigestTruth(Message, what="digest truth"):
     truths (``TruthSlice``) from that round on (the first at ``round``; the
     earlier ones stand) under version ``version``. The host digests again,
     under it, every round from ``round`` it has already digested
-    (``agent.digest``)."""
+    (``agent.digester``)."""
 
     host: Annotated[str, Str()]
     version: Annotated[int, Int(1)]

@@ -58,6 +58,7 @@ from dbmc.perturb import Perturbation
 from dbmc.result import Result
 from dbmc.scenario import Prepared
 from dbmc.trajectory import Trajectory
+from net.watch import TOKEN_GRACE_S
 from orchestrator import follow, recording
 from orchestrator.control import POLL_S, ControlPlane
 from orchestrator.deaths import HostDeaths
@@ -68,11 +69,10 @@ from orchestrator.rejoin_protocol import RejoinProtocol
 from orchestrator.router import RouterWatch
 from orchestrator.timeline import Timeline
 
-#: After a host's tokens vanish, wait this long for its stats or exit code
-#: before calling it dead (the stats and the tokens travel separately). A
-#: host that exits with an error is dead at once. So a dead host is detected
-#: within GRACE_S + CHECK_S of its tokens' loss (the README's bound: 2 s).
-GRACE_S = 1.5
+#: After a host's tokens vanish, the orchestrator waits TOKEN_GRACE_S for its
+#: stats or exit code before calling it dead. A host that exits with an error
+#: is dead at once. So a dead host is detected within TOKEN_GRACE_S + CHECK_S
+#: of its tokens' loss (docs/faults.md: 2 s).
 CHECK_S = 0.1
 #: Once every host has sent its stats, rounds still missing after this long
 #: are lost for good.
@@ -153,7 +153,7 @@ class Swarm:
         )
         self.notes: list[str] = []
         self.roster = Roster(p, opts.procs)
-        self.follow = follow.choose(p, opts, self.roster.agents(), self.traj, GRACE_S)
+        self.follow = follow.choose(p, opts, self.roster.agents(), self.traj, TOKEN_GRACE_S)
         self.collector = self.follow.collector
         # An embedded router is this process: losing it is losing the orchestrator (window 0).
         self.spawner = Spawner(opts.secure, opts.router_window if opts.connect else 0.0)
@@ -163,7 +163,7 @@ class Swarm:
             bool(opts.connect), opts.router_window, self.control, self.roster, self.notes
         )
         self.recorder = RecorderWatch(
-            opts, self.spawner, self.control, self.follow, self.router, self.notes, GRACE_S
+            opts, self.spawner, self.control, self.follow, self.router, self.notes, TOKEN_GRACE_S
         )
         self.deaths = HostDeaths(p, self.roster, self.follow, self.timeline, self.control)
         self.rejoins = RejoinProtocol(
@@ -300,7 +300,7 @@ class Swarm:
 
     def _check_hosts(self, started: bool) -> None:
         keep_going = self.opts.on_host_failure == "continue"
-        self.roster.check(started, GRACE_S, keep_going, self.deaths.died)
+        self.roster.check(started, TOKEN_GRACE_S, keep_going, self.deaths.died)
 
     def _check_stalled(self, idle: float) -> None:
         """Fail, naming what is missing, if every host has finished but some
