@@ -23,8 +23,7 @@ import time
 from pathlib import Path
 
 import net
-from tests.helpers import ENV, router
-from tests.test_crashes import Rounds
+from tests.helpers import ENV, Rounds, router
 
 REPEAT = 3
 #: Rounds between outages (the first after as many).

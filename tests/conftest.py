@@ -1,4 +1,5 @@
-"""Shared test set-up: rerun never sends usage data from the test suite."""
+"""Shared test set-up: rerun never sends usage data from the test suite, and
+the fixtures of the tests that start processes (marked ``swarm``)."""
 
 from __future__ import annotations
 
@@ -9,12 +10,12 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from tests.helpers import kill_family, kill_runs
+from tests.helpers import Rounds, Watch, kill_family, kill_runs
 
 os.environ.setdefault("CI", "true")
 
 
-# -- swarm fixtures (tests/test_swarm*.py) -------------------------------------
+# -- swarm fixtures ---------------------------------------------------------------
 # Named swarm_*: every process a swarm test starts is registered here and,
 # with all its descendants, killed and reaped at teardown, whatever happened.
 
@@ -59,3 +60,19 @@ def swarm_router() -> Iterator[str]:
         yield endpoint
     finally:
         session.close()
+
+
+@pytest.fixture
+def swarm_rounds() -> Iterator[Watch]:
+    """``Rounds`` watchers a test opens on (endpoint, run), closed at teardown."""
+    opened: list[Rounds] = []
+
+    def watch(endpoint: str, run: str) -> Rounds:
+        opened.append(Rounds(endpoint, run))
+        return opened[-1]
+
+    try:
+        yield watch
+    finally:
+        for r in opened:
+            r.close()

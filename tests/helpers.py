@@ -1,21 +1,52 @@
-"""Helpers shared by the test modules."""
+"""What the test modules share: the environment of the processes they start,
+the one way to start ``dbmc launch``, scenarios and their preparation, and the
+waits on a run (a round published, tokens declared, processes gone).
+
+Test modules import from here (and take fixtures from ``conftest.py``), never
+from one another.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import itertools
+import json
 import os
 import signal
 import subprocess
 import sys
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+import networkx as nx
+import numpy as np
 import psutil
+import zenoh
+from hypothesis import strategies as st
+from mcap.reader import make_reader
 
-#: The environment of every process a test starts: no display (so the recorder
-#: writes an .rrd instead of opening a viewer) and no rerun usage data.
+import net
+from dbmc import keys, scenario, wire
+from dbmc.scenario import Prepared
+from dbmc.simulate import Result, reference
+from dbmc_cli.main import build_parser
+from net import security
+from orchestrator import scenario_args
+from recorder.mcaplog import JsonDecoderFactory
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: The environment of every process a test starts: this checkout's packages
+#: first, no display (so a recorder writes an .rrd instead of opening a
+#: viewer) and no rerun usage data.
 ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-ENV["CI"] = "true"
+ENV.update(CI="true", RERUN_ANALYTICS="false", PYTHONPATH=str(ROOT))
+
+
+# -- processes ------------------------------------------------------------------
 
 
 def dbmc(*args: str, timeout: float = 600, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -28,6 +59,42 @@ def dbmc(*args: str, timeout: float = 600, cwd: Path | None = None) -> subproces
         cwd=cwd,
         env=ENV,
     )
+
+
+def launch(procs: list[subprocess.Popen[bytes]], *args: str) -> subprocess.Popen[bytes]:
+    """``dbmc launch --no-progress ARGS`` in a session of its own, added to
+    ``procs`` (the ``swarm_procs`` fixture reaps it)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dbmc_cli", "launch", "--no-progress", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=ENV,
+        start_new_session=True,
+    )
+    procs.append(proc)
+    return proc
+
+
+def finish(proc: subprocess.Popen[bytes], timeout: float = 240.0) -> tuple[int, str, str]:
+    """Wait for a started process: its exit code, stdout and stderr."""
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out.decode(), err.decode()
+
+
+def launch_json(procs: list[subprocess.Popen[bytes]], *args: str) -> dict[str, Any]:
+    """Run ``dbmc launch --json ARGS`` to its end and return its document (the run must be done)."""
+    code, out, err = finish(launch(procs, "--json", *args))
+    assert out, f"dbmc launch exited {code} without a report: {err}"
+    doc = json.loads(out)
+    assert doc["reason"] == "done", doc["error"] or err
+    return doc
+
+
+def info(path: Path) -> dict[str, Any]:
+    """``dbmc info --json`` of a recording (exit 1 only says a theorem check failed)."""
+    r = dbmc("info", str(path), "--json", timeout=120)
+    assert r.returncode in (0, 1) and r.stdout, r.stderr
+    return json.loads(r.stdout)
 
 
 def kill_family(proc: subprocess.Popen[bytes] | subprocess.Popen[str]) -> None:
@@ -65,14 +132,218 @@ def kill_runs(runs: list[str]) -> None:
     psutil.wait_procs(procs, timeout=10)
 
 
+def wait_gone(pids: list[int], timeout: float = 15.0) -> list[int]:
+    """PIDs still alive (not zombies) after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = []
+        for pid in pids:
+            try:
+                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                    alive.append(pid)
+            except psutil.NoSuchProcess:
+                pass
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.1)
+
+
 def router(endpoint: str) -> subprocess.Popen[bytes]:
     """``dbmc router`` on ``endpoint`` in a session of its own, returned once it
     listens (the caller kills and reaps it)."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "dbmc_cli", "router", "--listen", endpoint],
         stdout=subprocess.PIPE,
-        env={**ENV, "PYTHONPATH": str(Path(__file__).resolve().parents[1])},
+        env=ENV,
         start_new_session=True,
     )
     assert proc.stdout is not None and proc.stdout.readline().startswith(b"dbmc router ")
     return proc
+
+
+def listen() -> str:
+    """A free loopback endpoint for a router."""
+    return f"tcp/127.0.0.1:{net.free_port()}"
+
+
+# -- waits on a live run -----------------------------------------------------------
+
+
+class Rounds:
+    """The newest round any agent of ``run`` published, seen by a Zenoh client
+    of the test's own (with ``secure``: these certificates, as the recorder):
+    a fault is injected once the run is that far, not after a guessed delay.
+    A context manager, or closed by the ``swarm_rounds`` fixture."""
+
+    def __init__(self, endpoint: str, run: str, secure: Path | None = None) -> None:
+        self.newest = -1
+        self.changed = threading.Condition()
+        self.session = net.open_client(endpoint, 30.0, secure=security.of(secure, "recorder"))
+        self.sub = self.session.declare_subscriber(keys.states(run), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        r = wire.decode(sample.payload.to_bytes()).round
+        with self.changed:
+            if r > self.newest:
+                self.newest = r
+                self.changed.notify_all()
+
+    def wait(self, k: int, timeout: float = 60.0, proc: subprocess.Popen[bytes] | None = None) -> None:
+        """Until round ``k`` is published; fails after ``timeout`` or once ``proc`` (the run) ended."""
+        deadline = time.monotonic() + timeout
+        with self.changed:
+            while self.newest < k:
+                ended = proc is not None and proc.poll() is not None
+                assert not ended, f"the run ended before round {k} (at {self.newest})"
+                left = deadline - time.monotonic()
+                assert left > 0, f"round {k} not reached (at {self.newest})"
+                self.changed.wait(min(left, 0.5))  # wakes to look at proc too
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> Rounds:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+#: A ``Rounds`` on (endpoint, run): the ``swarm_rounds`` fixture.
+Watch = Callable[[str, str], Rounds]
+
+
+def wait_agents(session: zenoh.Session, run: str, n: int, proc: subprocess.Popen[bytes]) -> None:
+    """Until the n agents of ``run`` hold their liveliness tokens (at most 60 s)."""
+    deadline = time.monotonic() + 60
+    while len(list(session.liveliness().get(keys.alive_all(run), timeout=1.0))) < n:
+        assert proc.poll() is None and time.monotonic() < deadline, "the swarm never came up"
+        time.sleep(0.1)
+
+
+# -- scenarios -------------------------------------------------------------------
+
+#: A line swarm, its fields filled in by ``write``.
+LINE = """
+name = "{name}"
+seed = 3
+sources = ["1"]
+[graph]
+kind = "line"
+n = {n}
+[protocol]
+{protocol}
+[links]
+{links}
+[run]
+duration = {duration}
+dt = {dt}
+{timeline}
+"""
+
+#: 30 agents on 3 hosts, long enough in rounds to kill a host mid-run
+#: (test_swarm_host_death.py, test_swarm_rejoin.py).
+HOST_DEATH = """
+name = "death"
+seed = 5
+sources = ["1"]
+[graph]
+kind = "rgg"
+n = 30
+width = 2.0
+height = 1.0
+radius = 0.4
+seed = 2
+[protocol]
+kind = "ppt"
+Ts = 0.5
+[initial]
+kind = "overestimate"
+[links]
+delay = 1
+[run]
+duration = 25.0
+dt = 0.01
+run_id = "death"
+"""
+
+
+def write(path: Path, template: str, **fields: Any) -> Path:
+    """A scenario file: ``template`` with ``fields`` filled in."""
+    path.write_text(template.format(**fields))
+    return path
+
+
+def prepared(source: dict[str, Any] | Path, *flags: str) -> Prepared:
+    """The prepared scenario of a dict (``scenario.from_dict``), or of a TOML
+    file read as ``dbmc simulate FILE FLAGS`` reads it."""
+    if isinstance(source, Path):
+        return scenario_args.load(build_parser().parse_args(["simulate", str(source), *flags]))
+    sc = scenario.from_dict(source)
+    return scenario.prepare(sc, scenario.build_graph(sc.graph))
+
+
+def reference_of(path: Path, *flags: str) -> Result:
+    """The reference simulator's run of a scenario file."""
+    return reference(prepared(path, *flags))
+
+
+def feed_scenario(n: int = 40, duration: float = 3.0, change: float | None = 2.0) -> dict[str, Any]:
+    """The run the recorder tests publish (``recorder.feed``): PPT on an RGG,
+    the source set changing to node 5 at ``change`` unless None."""
+    data: dict[str, Any] = {
+        "name": "recorder-test",
+        "graph": {"kind": "rgg", "n": n, "seed": 3, "width": 1.0, "height": 1.0, "radius": 0.3},
+        "protocol": {"kind": "ppt", "Ts": 0.25},
+        "run": {"duration": duration, "dt": 0.01},
+    }
+    if change is not None:
+        data["timeline"] = [{"t": change, "sources": ["5"]}]
+    return data
+
+
+@st.composite
+def connected_graphs(draw: st.DrawFn) -> tuple[nx.Graph, tuple[str, ...]]:
+    """A random connected weighted graph (a random tree plus extra edges) and a source set."""
+    n = draw(st.integers(2, 14))
+    g = nx.Graph()
+    weights = st.one_of(st.integers(1, 4).map(float), st.floats(0.1, 5.0))
+    for i in range(1, n):
+        g.add_edge(str(i), str(draw(st.integers(0, i - 1))), weight=draw(weights))
+    for _ in range(draw(st.integers(0, n))):
+        a, b = draw(st.integers(0, n - 1)), draw(st.integers(0, n - 1))
+        if a != b:
+            g.add_edge(str(a), str(b), weight=draw(weights))
+    k = draw(st.integers(1, n - 1))
+    sources = tuple(sorted(draw(st.sets(st.sampled_from(sorted(g.nodes)), min_size=k, max_size=k))))
+    return g, sources
+
+
+# -- results ---------------------------------------------------------------------
+
+
+def assert_same_trajectory(npz: Path, ref: Result) -> None:
+    """What the swarm published equals the reference simulator's run."""
+    got = np.load(npz)
+    assert np.array_equal(got["rec_rounds"], ref.rec_rounds)
+    assert np.max(np.abs(got["rec_x"] - ref.rec_x)) <= 1e-12
+    assert np.max(np.abs(got["max_e"] - ref.max_e)) <= 1e-12
+    assert np.max(np.abs(got["min_e"] - ref.min_e)) <= 1e-12
+
+
+def total(doc: dict[str, Any], field: str) -> int:
+    """A ``dbmc launch --json`` document's ``field`` summed over its hosts."""
+    return sum(int(h[field]) for h in doc["hosts"].values())
+
+
+def recorded_states(path: Path, n: int, rounds: int) -> np.ndarray:
+    """x[k, i] of every state in a recording (mcap's seeking reader); NaN where absent."""
+    x = np.full((rounds + 1, n), np.nan)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[JsonDecoderFactory()])
+        for schema, _, _, d in reader.iter_decoded_messages():
+            if schema is not None and schema.name == "dbmc.State":
+                assert np.isnan(x[d["round"], d["index"]]), "duplicate state"
+                x[d["round"], d["index"]] = d["x"]
+    return x

@@ -14,22 +14,21 @@ from dbmc.messages import HostSlice
 from dbmc.runconfig import HostConfig
 from dbmc.simulate import reference
 from dbmc.topology import split
+from tests.helpers import prepared
 
 
-def prepared(**links: Any) -> scenario.Prepared:
-    sc = scenario.from_dict(
-        {
-            "name": "agents-test",
-            "seed": 4,
-            "graph": {"kind": "rgg", "n": 24, "seed": 3, "width": 1.0, "height": 1.0, "radius": 0.4},
-            "protocol": {"kind": "ppt", "Ts": 0.25},
-            "links": links,
-            "perturbation": {"kind": "sinusoid", "low": 0.9, "high": 1.1},
-            "run": {"duration": 1.5, "dt": 0.01, "record_budget_mb": 100.0},
-            "timeline": [{"t": 0.7, "sources": ["5"]}, {"t": 0.3, "perturbation": True}],
-        }
-    )
-    return scenario.prepare(sc, scenario.build_graph(sc.graph))
+def agents_scenario(**links: Any) -> dict[str, Any]:
+    """PPT on a 24-node RGG with these links, a perturbation and a source change."""
+    return {
+        "name": "agents-test",
+        "seed": 4,
+        "graph": {"kind": "rgg", "n": 24, "seed": 3, "width": 1.0, "height": 1.0, "radius": 0.4},
+        "protocol": {"kind": "ppt", "Ts": 0.25},
+        "links": links,
+        "perturbation": {"kind": "sinusoid", "low": 0.9, "high": 1.1},
+        "run": {"duration": 1.5, "dt": 0.01, "record_budget_mb": 100.0},
+        "timeline": [{"t": 0.7, "sources": ["5"]}, {"t": 0.3, "perturbation": True}],
+    }
 
 
 def agent_sets(p: scenario.Prepared, groups: list[np.ndarray]) -> list[AgentSet]:
@@ -84,7 +83,7 @@ def run_swarm(p: scenario.Prepared, sets: list[AgentSet], seed: int) -> np.ndarr
 
 @pytest.mark.parametrize("hosts", [24, 3, 1], ids=["K=1", "3 sets", "one set"])
 def test_agent_sets_reproduce_the_reference(hosts: int) -> None:
-    p = prepared(delay=2, jitter=2, loss=0.1)
+    p = prepared(agents_scenario(delay=2, jitter=2, loss=0.1))
     ref = reference(p)
     assert len(ref.rec_rounds) == p.rounds + 1
     sets = agent_sets(p, split(p.topo, hosts))
@@ -96,7 +95,7 @@ def test_agent_sets_reproduce_the_reference(hosts: int) -> None:
 
 
 def test_a_set_steps_only_once_every_sender_is_in() -> None:
-    p = prepared(delay=0)
+    p = prepared(agents_scenario(delay=0))
     a = agent_sets(p, split(p.topo, 2))[0]
     states = [wire.encode(wire.State(int(node), 0, 0.0, 1.0, 0)) for node in a.cfg.sender_index]
     a.take(list(range(len(states) - 1)), states[:-1])
@@ -106,7 +105,7 @@ def test_a_set_steps_only_once_every_sender_is_in() -> None:
 
 
 def test_bad_payloads_are_dropped_and_counted() -> None:
-    p = prepared(delay=1)
+    p = prepared(agents_scenario(delay=1))
     (a,) = agent_sets(p, split(p.topo, 1))
     node = int(a.cfg.sender_index[0])
     good = wire.encode(wire.State(node, 0, 0.0, 1.0, 0))

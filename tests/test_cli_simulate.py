@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from dbmc_cli.main import main
-from tests.helpers import dbmc
+from tests.helpers import dbmc, prepared
 
 
+@pytest.mark.swarm
 def test_simulate_writes_documented_npz_and_png(tmp_path: Path) -> None:
     out, png = tmp_path / "run.npz", tmp_path / "run.png"
     r = dbmc("simulate", "--duration", "60", "--out", str(out), "--plot", str(png), "--no-progress")
@@ -36,6 +37,7 @@ def test_simulate_writes_documented_npz_and_png(tmp_path: Path) -> None:
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temporary files left behind"
 
 
+@pytest.mark.swarm
 def test_json_summary_and_source_change(tmp_path: Path) -> None:
     scen = tmp_path / "s.toml"
     scen.write_text(
@@ -52,6 +54,7 @@ def test_json_summary_and_source_change(tmp_path: Path) -> None:
     assert s["final_max_abs_error"] < 1e-3
 
 
+@pytest.mark.swarm
 def test_paper_pt_setting_passes_its_checks() -> None:
     r = dbmc(
         "simulate",
@@ -76,6 +79,7 @@ def test_paper_pt_setting_passes_its_checks() -> None:
     assert s["n"] == 500
 
 
+@pytest.mark.swarm
 def test_failed_theorem_check_gives_exit_status_1() -> None:
     # Δ too coarse for PT with h = 2 on this graph: not exact at T̄, reported as a failure.
     r = dbmc(
@@ -85,6 +89,7 @@ def test_failed_theorem_check_gives_exit_status_1() -> None:
     assert "[FAIL] PT exact at Tbar" in r.stdout
 
 
+@pytest.mark.swarm
 def test_analyze_prints_the_truth(tmp_path: Path) -> None:
     g = tmp_path / "g.txt"
     g.write_text("a b 1\nb c 1\nc d 1\nd e 1\n")
@@ -97,6 +102,7 @@ def test_analyze_prints_the_truth(tmp_path: Path) -> None:
     assert "effective diameter D(G) = 5" in r.stdout
 
 
+@pytest.mark.swarm
 def test_zeta_is_shown_as_its_distance_from_one() -> None:
     # On the paper's graph ζ = 0.999999999412: twelve digits that hide 1 − ζ.
     r = dbmc("analyze", "--nodes", "0")
@@ -129,6 +135,7 @@ EDGES_OK = "1 2 1.0\n2 3 1.0\n3 4 2.0\n"
         (EDGES_OK, ["--loss", "1.5"], "links.loss = 1.5 must be in [0, 1)"),
     ],
 )
+@pytest.mark.swarm
 def test_validation_errors_through_the_cli(
     tmp_path: Path, graph_text: str, args: list[str], message: str
 ) -> None:
@@ -151,6 +158,7 @@ def test_validation_errors_through_the_cli(
         ("x", ".dat", "unknown file type '.dat'"),
     ],
 )
+@pytest.mark.swarm
 def test_bad_scenarios_through_the_cli(tmp_path: Path, content: str, suffix: str, message: str) -> None:
     f = tmp_path / f"s{suffix}"
     f.write_text(content)
@@ -165,6 +173,7 @@ def test_missing_file_and_in_process_entry(capsys: pytest.CaptureFixture[str]) -
     assert "no such file" in capsys.readouterr().err
 
 
+@pytest.mark.swarm
 def test_a_reader_that_leaves_early_gets_no_traceback() -> None:
     """``dbmc analyze ... | head``: the pipe closes before dbmc writes."""
     import subprocess
@@ -186,12 +195,11 @@ def test_a_reader_that_leaves_early_gets_no_traceback() -> None:
 
 
 def _figure(data: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
-    from dbmc import scenario, summary
+    from dbmc import summary
     from dbmc.simulate import reference
     from dbmc_cli import report
 
-    sc = scenario.from_dict(data)
-    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    p = prepared(data)
     res = reference(p)
     s = summary.summary(p, res)
     fig = report.figure(p, res, s)

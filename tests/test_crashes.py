@@ -11,26 +11,19 @@ import os
 import re
 import signal
 import subprocess
-import sys
-import threading
 import time
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
-import zenoh
 
-import net
-from dbmc import keys, scenario, wire
 from recorder.feed import reference_feed
-from tests.helpers import ENV, dbmc, router
-from tests.test_recorder_launch import recorded_states
+from tests.helpers import Rounds, Watch, dbmc, info, launch, listen, prepared, recorded_states, router
 
-ROOT = Path(__file__).resolve().parents[1]
-PROC_ENV = {**ENV, "PYTHONPATH": str(ROOT)}
+pytestmark = pytest.mark.swarm
 
 SCENARIO = """
 name = "crash"
@@ -59,81 +52,20 @@ def write(tmp: Path, clock: str, duration: float) -> Path:
     return path
 
 
-def launch(procs: list[subprocess.Popen[bytes]], *args: str) -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dbmc_cli", "launch", "--no-progress", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        env=PROC_ENV,
-        cwd=ROOT,
-    )
-    procs.append(proc)
-    return proc
-
-
-class Rounds:
-    """The newest round any agent of ``run`` published, seen by a client of the test's own."""
-
-    def __init__(self, endpoint: str, run: str) -> None:
-        self.newest = -1
-        self.lock = threading.Lock()
-        self.session = net.open_client(endpoint, 30.0)
-        self.sub = self.session.declare_subscriber(keys.states(run), self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        r = wire.decode(sample.payload.to_bytes()).round
-        with self.lock:
-            self.newest = max(self.newest, r)
-
-    def wait(self, k: int, timeout: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout
-        while self.newest < k:
-            assert time.monotonic() < deadline, f"round {k} not reached (at {self.newest})"
-            time.sleep(0.05)
-
-    def close(self) -> None:
-        self.sub.undeclare()
-        self.session.close()
-
-
-@pytest.fixture
-def rounds_of() -> Iterator[list[Rounds]]:
-    opened: list[Rounds] = []
-    yield opened
-    for r in opened:
-        r.close()
-
-
-def watch(opened: list[Rounds], endpoint: str, run: str) -> Rounds:
-    r = Rounds(endpoint, run)
-    opened.append(r)
-    return r
-
-
 def children(proc: subprocess.Popen[bytes], what: str) -> list[psutil.Process]:
     """The processes ``proc`` started whose command line runs ``python -m <what>``."""
     return [c for c in psutil.Process(proc.pid).children(recursive=True) if what in c.cmdline()[1:3]]
 
 
-def info(path: Path) -> dict:
-    r = dbmc("info", str(path), "--json", timeout=120)
-    assert r.returncode in (0, 1), r.stderr
-    return json.loads(r.stdout)
-
-
-def listen() -> str:
-    return f"tcp/127.0.0.1:{net.free_port()}"
-
-
 def recorder_killed_run(
-    tmp: Path, procs: list, opened: list, run: str, duration: float, *extra: str
+    tmp: Path, procs: list, watch: Watch, run: str, duration: float, *extra: str
 ) -> tuple[int, bytes, str, Path]:
     """A realtime run whose recorder is SIGKILLed at round 100: (exit code,
     stdout, stderr, recording)."""
     ep, out = listen(), tmp / f"{run}.mcap"
     p = launch(procs, str(write(tmp, "realtime", duration)), "--run-id", run, "--listen", ep,
                "--record", str(out), "--rrd", str(tmp / f"{run}.rrd"), *extra)
-    watch(opened, ep, run).wait(100)
+    watch(ep, run).wait(100)
     (rec,) = children(p, "recorder")
     rec.send_signal(signal.SIGKILL)
     stdout, err = p.communicate(timeout=120)
@@ -141,9 +73,9 @@ def recorder_killed_run(
 
 
 def test_recorder_killed_fails_the_run_naming_it(
-    tmp_path: Path, swarm_procs: list, rounds_of: list
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
 ) -> None:
-    code, _, text, out = recorder_killed_run(tmp_path, swarm_procs, rounds_of, "rkill", 5.0)
+    code, _, text, out = recorder_killed_run(tmp_path, swarm_procs, swarm_rounds, "rkill", 5.0)
     assert code == 1, text
     m = re.search(r"recorder \(\S+\) was killed by SIGKILL during the run.*?; (\d+) of the (\d+) st", text)
     assert m, text
@@ -153,10 +85,10 @@ def test_recorder_killed_fails_the_run_naming_it(
 
 
 def test_restart_recorder_writes_a_continuation_read_as_one(
-    tmp_path: Path, swarm_procs: list, rounds_of: list
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
 ) -> None:
     code, stdout, err, out = recorder_killed_run(
-        tmp_path, swarm_procs, rounds_of, "rrest", 5.0, "--restart-recorder", "--json"
+        tmp_path, swarm_procs, swarm_rounds, "rrest", 5.0, "--restart-recorder", "--json"
     )
     assert code == 0, err
     doc = json.loads(stdout)
@@ -174,7 +106,7 @@ def test_restart_recorder_writes_a_continuation_read_as_one(
 
 @pytest.mark.parametrize("where", ["--listen", "--connect"])
 def test_orchestrator_killed_everyone_leaves(
-    tmp_path: Path, swarm_procs: list, rounds_of: list, swarm_run: Callable[[str], str], where: str
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch, swarm_run: Callable[[str], str], where: str
 ) -> None:
     """With its embedded router (``--listen``) the router goes with it; with
     a router of its own (``--connect``) only its token goes. Whatever the
@@ -184,7 +116,7 @@ def test_orchestrator_killed_everyone_leaves(
         swarm_procs.append(router(ep))
     p = launch(swarm_procs, str(write(tmp_path, "realtime", 30.0)), "--run-id", run, where, ep,
                "--record", str(out), "--rrd", str(tmp_path / "o.rrd"))
-    watch(rounds_of, ep, run).wait(100)
+    swarm_rounds(ep, run).wait(100)
     kids = children(p, "agent") + children(p, "recorder")
     assert len(kids) == 3
     p.send_signal(signal.SIGKILL)  # the orchestrator only: its children live in sessions of their own
@@ -197,7 +129,7 @@ def test_orchestrator_killed_everyone_leaves(
 
 
 def test_router_restarted_lockstep_resumes_and_equals_the_reference(
-    tmp_path: Path, swarm_procs: list, rounds_of: list
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
 ) -> None:
     ep, out = listen(), tmp_path / "z.mcap"
     rt = router(ep)
@@ -205,10 +137,10 @@ def test_router_restarted_lockstep_resumes_and_equals_the_reference(
     scen = write(tmp_path, "lockstep", 25.0)
     p = launch(swarm_procs, str(scen), "--run-id", "zrt", "--connect", ep, "--record", str(out),
                "--rrd", str(tmp_path / "z.rrd"), "--json")
-    watch(rounds_of, ep, "zrt").wait(300)
+    swarm_rounds(ep, "zrt").wait(300)
     os.killpg(rt.pid, signal.SIGKILL)
     rt.wait()
-    time.sleep(2.0)
+    time.sleep(2.0)  # the outage: the recording's gap below is at least this long
     swarm_procs.append(router(ep))
     stdout, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
@@ -218,8 +150,7 @@ def test_router_restarted_lockstep_resumes_and_equals_the_reference(
     col = doc["collector"]
     assert col["digests"] > 0 and "states" not in col, col
     assert set(col["dropped"]) <= {"duplicate"}, col
-    sc = scenario.from_dict(tomllib.loads(scen.read_text()))
-    prep = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    prep = prepared(tomllib.loads(scen.read_text()))
     x = recorded_states(out, prep.topo.n, prep.rounds)
     np.testing.assert_array_equal(x, reference_feed(prep, "zrt").x)  # every round, bit for bit
     s = info(out)
@@ -227,13 +158,13 @@ def test_router_restarted_lockstep_resumes_and_equals_the_reference(
     assert len(s["recording"]["gaps"]) == 1 and s["recording"]["gaps"][0]["s"] >= 2.0
 
 
-def test_router_gone_for_good_is_named(tmp_path: Path, swarm_procs: list, rounds_of: list) -> None:
+def test_router_gone_for_good_is_named(tmp_path: Path, swarm_procs: list, swarm_rounds: Watch) -> None:
     ep = listen()
     rt = router(ep)
     swarm_procs.append(rt)
     p = launch(swarm_procs, str(write(tmp_path, "lockstep", 100.0)), "--run-id", "zgone", "--connect", ep,
                "--no-record", "--router-window", "2")
-    watch(rounds_of, ep, "zgone").wait(100)
+    swarm_rounds(ep, "zgone").wait(100)
     os.killpg(rt.pid, signal.SIGKILL)
     rt.wait()
     _, err = p.communicate(timeout=120)
@@ -243,13 +174,13 @@ def test_router_gone_for_good_is_named(tmp_path: Path, swarm_procs: list, rounds
 
 
 def test_second_orchestrator_on_a_live_run_id_refuses(
-    tmp_path: Path, swarm_procs: list, rounds_of: list
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
 ) -> None:
     ep = listen()
     swarm_procs.append(router(ep))
     scen = str(write(tmp_path, "realtime", 30.0))
     first = launch(swarm_procs, scen, "--run-id", "clash", "--connect", ep, "--no-record")
-    watch(rounds_of, ep, "clash").wait(10)
+    swarm_rounds(ep, "clash").wait(10)
     r = dbmc("launch", scen, "--run-id", "clash", "--connect", ep, "--no-record", "--no-progress",
              timeout=120)
     assert r.returncode == 2, r.stderr
@@ -258,11 +189,11 @@ def test_second_orchestrator_on_a_live_run_id_refuses(
     assert first.poll() is None  # the first run goes on
 
 
-def test_dead_host_counts_up_to_its_death(tmp_path: Path, swarm_procs: list, rounds_of: list) -> None:
+def test_dead_host_counts_up_to_its_death(tmp_path: Path, swarm_procs: list, swarm_rounds: Watch) -> None:
     ep, out = listen(), tmp_path / "h.mcap"
     p = launch(swarm_procs, str(write(tmp_path, "realtime", 5.0)), "--run-id", "hdead", "--listen", ep,
                "--record", str(out), "--rrd", str(tmp_path / "h.rrd"), "--json", "--on-host-failure", "stop")
-    watch(rounds_of, ep, "hdead").wait(100)
+    swarm_rounds(ep, "hdead").wait(100)
     (host,) = [c for c in children(p, "agent") if "h1" in c.cmdline()]
     host.send_signal(signal.SIGKILL)
     stdout, err = p.communicate(timeout=120)
@@ -276,17 +207,17 @@ def test_dead_host_counts_up_to_its_death(tmp_path: Path, swarm_procs: list, rou
 
 
 def test_router_restarted_realtime_goes_on_and_counts_the_gap(
-    tmp_path: Path, swarm_procs: list, rounds_of: list
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
 ) -> None:
     ep, out = listen(), tmp_path / "q.mcap"
     rt = router(ep)
     swarm_procs.append(rt)
     p = launch(swarm_procs, str(write(tmp_path, "realtime", 6.0)), "--run-id", "qrt", "--connect", ep,
                "--record", str(out), "--rrd", str(tmp_path / "q.rrd"), "--json")
-    watch(rounds_of, ep, "qrt").wait(150)
+    swarm_rounds(ep, "qrt").wait(150)
     os.killpg(rt.pid, signal.SIGKILL)
     rt.wait()
-    time.sleep(1.0)
+    time.sleep(1.0)  # the outage the recording counts as its one gap
     swarm_procs.append(router(ep))
     stdout, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
@@ -298,9 +229,9 @@ def test_router_restarted_realtime_goes_on_and_counts_the_gap(
     assert len(s["recording"]["gaps"]) == 1
 
 
-def test_recorder_optional_the_run_goes_on(tmp_path: Path, swarm_procs: list, rounds_of: list) -> None:
+def test_recorder_optional_the_run_goes_on(tmp_path: Path, swarm_procs: list, swarm_rounds: Watch) -> None:
     code, stdout, err, _ = recorder_killed_run(
-        tmp_path, swarm_procs, rounds_of, "ropt", 4.0, "--recorder-optional", "--json"
+        tmp_path, swarm_procs, swarm_rounds, "ropt", 4.0, "--recorder-optional", "--json"
     )
     assert code == 0, err
     doc = json.loads(stdout)
@@ -329,12 +260,12 @@ def stall_recorder(p: subprocess.Popen[bytes], rounds: Rounds) -> None:
         rec.send_signal(signal.SIGCONT)
 
 
-def stalled_run(tmp: Path, procs: list, opened: list, run: str, *extra: str) -> tuple[int, dict, str, Path]:
+def stalled_run(tmp: Path, procs: list, watch: Watch, run: str, *extra: str) -> tuple[int, dict, str, Path]:
     """A lockstep run whose recorder stalls at round 100: (exit code, --json, stderr, recording)."""
     ep, out = listen(), tmp / f"{run}.mcap"
     p = launch(procs, str(write(tmp, "lockstep", 20.0)), "--run-id", run, "--listen", ep,
                "--record", str(out), "--rrd", str(tmp / f"{run}.rrd"), "--json", *extra)
-    r = watch(opened, ep, run)
+    r = watch(ep, run)
     r.wait(100)
     stall_recorder(p, r)
     stdout, err = p.communicate(timeout=120)
@@ -349,8 +280,7 @@ def check_recording_after_stall(out: Path, recorded: int, published: int) -> Non
     assert st["published"] == published == 30 * 2001 and st["recorded"] == recorded
     assert st["lost"] == published - recorded > 0 and st["rejected"] == {}  # no genuine state refused
     assert s["recording"]["finished"] and s["recording"]["reason"] == "done"
-    sc = scenario.from_dict(tomllib.loads((out.parent / "lockstep.toml").read_text()))
-    prep = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    prep = prepared(tomllib.loads((out.parent / "lockstep.toml").read_text()))
     x = recorded_states(out, prep.topo.n, prep.rounds)
     held = ~np.isnan(x)
     assert held.sum() == recorded and held[-1].all()
@@ -358,9 +288,9 @@ def check_recording_after_stall(out: Path, recorded: int, published: int) -> Non
 
 
 def test_recorder_stalled_fails_the_run_with_the_states_lost(
-    tmp_path: Path, swarm_procs: list, rounds_of: list
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
 ) -> None:
-    code, doc, err, out = stalled_run(tmp_path, swarm_procs, rounds_of, "rstall")
+    code, doc, err, out = stalled_run(tmp_path, swarm_procs, swarm_rounds, "rstall")
     assert code == 1, err
     m = re.search(r"the recorder \(\S+\) finished with (\d+) of the (\d+) states published \((\d+) lost\); "
                   r"its link to the router was cut at round \d+", err)
@@ -372,9 +302,9 @@ def test_recorder_stalled_fails_the_run_with_the_states_lost(
 
 
 def test_recorder_stalled_optional_notes_the_states_lost(
-    tmp_path: Path, swarm_procs: list, rounds_of: list
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
 ) -> None:
-    code, doc, err, out = stalled_run(tmp_path, swarm_procs, rounds_of, "rstallopt", "--recorder-optional")
+    code, doc, err, out = stalled_run(tmp_path, swarm_procs, swarm_rounds, "rstallopt", "--recorder-optional")
     assert code == 0, err
     (note,) = [n for n in doc["notes"] if "--recorder-optional" in n]
     m = re.search(r"the recorder \(\S+\) holds (\d+) of the (\d+) states published \((\d+) lost\); "

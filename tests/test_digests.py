@@ -5,6 +5,8 @@ must not believe is dropped and counted."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from agent.digest import Digester
@@ -15,23 +17,22 @@ from dbmc.simulate import Result, Simulation, Trajectory, reference
 from dbmc.topology import split
 from orchestrator.collector import DigestCollector
 from orchestrator.swarm import truth_messages
+from tests.helpers import prepared
 
 
-def prepared(budget_mb: float) -> scenario.Prepared:
-    sc = scenario.from_dict(
-        {
-            "name": "digests-test",
-            "seed": 4,
-            "graph": {"kind": "rgg", "n": 30, "seed": 3, "width": 1.0, "height": 1.0, "radius": 0.4},
-            "sources": ["1"],
-            "protocol": {"kind": "ppt", "Ts": 0.25},
-            "initial": {"kind": "overestimate"},
-            "links": {"delay": 1, "jitter": 1},
-            "run": {"duration": 1.0, "dt": 0.01, "record_budget_mb": budget_mb},
-            "timeline": [{"t": 0.4, "sources": ["9"]}],
-        }
-    )
-    return scenario.prepare(sc, scenario.build_graph(sc.graph))
+def digests_scenario(budget_mb: float) -> dict[str, Any]:
+    """PPT on a 30-node RGG with delays, a source change and this record budget."""
+    return {
+        "name": "digests-test",
+        "seed": 4,
+        "graph": {"kind": "rgg", "n": 30, "seed": 3, "width": 1.0, "height": 1.0, "radius": 0.4},
+        "sources": ["1"],
+        "protocol": {"kind": "ppt", "Ts": 0.25},
+        "initial": {"kind": "overestimate"},
+        "links": {"delay": 1, "jitter": 1},
+        "run": {"duration": 1.0, "dt": 0.01, "record_budget_mb": budget_mb},
+        "timeline": [{"t": 0.4, "sources": ["9"]}],
+    }
 
 
 def every_round(p: scenario.Prepared) -> np.ndarray:
@@ -95,7 +96,7 @@ def assert_bitwise(got: Result, ref: Result) -> None:
 
 def test_combined_digests_are_the_reference_bit_for_bit() -> None:
     for budget_mb, burst in ((100.0, 7), (0.005, 1), (0.005, 32)):
-        p = prepared(budget_mb)
+        p = prepared(digests_scenario(budget_mb))
         groups = split(p.topo, 3)
         digests = host_digests(p, groups, burst)
         col = collect(p, groups, digests, seed=burst)
@@ -106,7 +107,7 @@ def test_combined_digests_are_the_reference_bit_for_bit() -> None:
 
 
 def test_digests_it_must_not_believe_are_dropped_and_counted() -> None:
-    p = prepared(100.0)
+    p = prepared(digests_scenario(100.0))
     groups = split(p.topo, 2)
     digests = host_digests(p, groups, 10)
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, trajectory(p), p.rounds, True)
@@ -151,7 +152,7 @@ FAULTS = [
 
 
 def faulty(n_groups: int) -> tuple[scenario.Prepared, list[np.ndarray]]:
-    sc = scenario.from_dict(
+    p = prepared(
         {
             "name": "digests-faults",
             "seed": 4,
@@ -164,7 +165,6 @@ def faulty(n_groups: int) -> tuple[scenario.Prepared, list[np.ndarray]]:
             "timeline": FAULTS,
         }
     )
-    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
     return p, split(p.topo, n_groups)
 
 
@@ -228,7 +228,7 @@ def test_a_lost_digest_is_asked_for_again_and_nothing_is_lost() -> None:
     """A digest lost on the way (a router outage): the later ones wait, the
     collector names the rounds missing (``gaps``), the host digests them again
     from the states it keeps (``Digester.since``), and the run is whole."""
-    p = prepared(100.0)
+    p = prepared(digests_scenario(100.0))
     groups = split(p.topo, 2)
     traj = trajectory(p)
     truths = truth_messages(p, traj)

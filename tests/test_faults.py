@@ -15,7 +15,7 @@ import pytest
 from dbmc import checks, faults, scenario, summary
 from dbmc.errors import DbmcError
 from dbmc.simulate import Result, reference
-from tests.helpers import dbmc
+from tests.helpers import dbmc, prepared
 
 DT = 0.1
 
@@ -31,13 +31,8 @@ def run(timeline: list[dict[str, Any]], **sections: Any) -> tuple[scenario.Prepa
     }
     for key, value in sections.items():
         data[key] = {**data.get(key, {}), **value} if isinstance(value, dict) else value
-    p = scenario.prepare(*_built(data))
+    p = prepared(data)
     return p, reference(p)
-
-
-def _built(data: dict[str, Any]) -> tuple[scenario.Scenario, Any]:
-    sc = scenario.from_dict(data)
-    return sc, scenario.build_graph(sc.graph)
 
 
 def states(p: scenario.Prepared, res: Result, node: str) -> np.ndarray:
@@ -311,6 +306,7 @@ def test_scenario_round_trips_its_fault_entries() -> None:
     assert [e.fault for e in again.timeline] == [e.fault for e in p.scenario.timeline]
 
 
+@pytest.mark.swarm
 def test_cli_simulate_reports_faults_and_realtime_launch_refuses_them() -> None:
     common = ["--set", "graph.kind=line", "--set", "graph.n=6", "--duration", "10", "--no-progress"]
     out = dbmc("simulate", *common, "--protocol", "nominal", "--fault", "t=2:cut=3-4", "--json")
@@ -324,6 +320,7 @@ def test_cli_simulate_reports_faults_and_realtime_launch_refuses_them() -> None:
     assert launch.returncode == 2 and "lockstep clock only" in launch.stderr
 
 
+@pytest.mark.swarm
 def test_figures_marks_faults_and_tables_recovery_per_protocol(tmp_path: Any) -> None:
     folder = tmp_path / "sc"
     folder.mkdir()

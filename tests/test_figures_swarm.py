@@ -12,6 +12,8 @@ import pytest
 
 from tests.helpers import dbmc
 
+pytestmark = pytest.mark.swarm
+
 #: scenario -> overrides that shorten it but keep its theorem's bound in reach.
 CASES = {
     "ppt-rgg": ["protocol.Ts=1.0", "run.duration=14.0"],  # (D(G)-1)·Ts = 13 s

@@ -75,6 +75,7 @@ def mesh(mesh_ok: None) -> Iterator[netns.Mesh]:
     assert not m.leftovers()
 
 
+@pytest.mark.swarm
 def test_a_swarm_across_three_namespaces_equals_the_reference(mesh: netns.Mesh, tmp_path: Path) -> None:
     npz, mcap = tmp_path / "lockstep.npz", tmp_path / "lockstep.mcap"
     doc = swarm(mesh, "mesh1", *LOCKSTEP, "--out", str(npz), "--record", str(mcap))
@@ -106,6 +107,7 @@ def test_a_swarm_across_three_namespaces_equals_the_reference(mesh: netns.Mesh, 
     print(f"mesh lockstep: {fast_per_round * 1e3:.1f} ms/round; throttled: {slow_per_round * 1e3:.1f}")
 
 
+@pytest.mark.swarm
 def test_the_mesh_is_removed_when_its_block_fails(mesh_ok: None) -> None:
     with pytest.raises(RuntimeError, match="inside"), netns.Mesh() as m:
         assert set(m.ns.values()) <= netns.namespaces()
@@ -115,6 +117,7 @@ def test_the_mesh_is_removed_when_its_block_fails(mesh_ok: None) -> None:
     assert not set(m.ns.values()) & netns.namespaces()
 
 
+@pytest.mark.swarm
 def test_router_rejects_a_malformed_endpoint() -> None:
     r = dbmc("router", "--listen", "10.0.0.1:7447")
     assert r.returncode == 2
@@ -190,7 +193,12 @@ def test_a_host_waits_for_a_config_slower_than_two_seconds() -> None:
 
     with router, zenoh.open(net.config("client", connect=endpoint)) as client:
         queryable = router.declare_queryable(keys.ctrl("slow", "config"), slow)
-        time.sleep(0.3)  # the declaration reaches the client's router
+        querier = client.declare_querier(keys.ctrl("slow", "config"))
+        deadline = time.monotonic() + 10
+        while not querier.matching_status.matching:  # the declaration reaches the client's router
+            assert time.monotonic() < deadline, "the queryable never reached the client"
+            time.sleep(0.01)
+        querier.undeclare()
         assert host.fetch_config(client, "slow", "h3", timeout=20.0)[0] == SLICE
         assert len(replies) == 1
         queryable.undeclare()
@@ -218,6 +226,7 @@ def test_a_client_given_several_routers_joins_the_first_that_answers() -> None:
             assert [str(z) for z in client.info.routers_zid()] == [str(first.zid())]
 
 
+@pytest.mark.swarm
 def test_router_prints_its_endpoint_and_stops_cleanly_on_sigterm(
     swarm_procs: list[subprocess.Popen[bytes]],
 ) -> None:

@@ -11,8 +11,7 @@ from hypothesis import strategies as st
 from dbmc import checks, gains, truth
 from dbmc.simulate import Simulation, run
 from dbmc.topology import compile_graph
-
-from .test_truth import connected_graphs
+from tests.helpers import connected_graphs
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -32,19 +32,15 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
 import net
-from dbmc import scenario, summary
+from dbmc import keys, summary
+from dbmc.messages import decode_heard
 from dbmc.simulate import reference
 from dbmc_cli.main import main as cli_main
 from recorder import reader
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
 from recorder.mcaplog import JsonDecoderFactory
 from recorder.stream import rerun_cli
-from tests.helpers import dbmc
-
-ENV = {**os.environ, "CI": "true", "RERUN_ANALYTICS": "false"}
-ENV.pop("DISPLAY", None)
-ENV.pop("WAYLAND_DISPLAY", None)
-
+from tests.helpers import ENV, dbmc, feed_scenario, prepared, wait_gone
 
 # --- fixtures: router, processes, the reference run --------------------------------------
 
@@ -92,19 +88,6 @@ def procs() -> Iterator[Procs]:
         ps.reap()
 
 
-def prepared(n: int = 40, duration: float = 3.0, change: float | None = 2.0) -> scenario.Prepared:
-    data: dict[str, Any] = {
-        "name": "recorder-test",
-        "graph": {"kind": "rgg", "n": n, "seed": 3, "width": 1.0, "height": 1.0, "radius": 0.3},
-        "protocol": {"kind": "ppt", "Ts": 0.25},
-        "run": {"duration": duration, "dt": 0.01},
-    }
-    if change is not None:
-        data["timeline"] = [{"t": change, "sources": ["5"]}]
-    sc = scenario.from_dict(data)
-    return scenario.prepare(sc, scenario.build_graph(sc.graph))
-
-
 def recorder(procs: Procs, endpoint: str, run: str, out: Path, *extra: str) -> subprocess.Popen[str]:
     return procs.start("-m", "recorder", "--connect", endpoint, "--run", run, "--out", str(out), *extra)
 
@@ -113,6 +96,18 @@ def finish(p: subprocess.Popen[str], timeout: float = 60) -> str:
     _, err = p.communicate(timeout=timeout)
     assert p.returncode == 0, err
     return err
+
+
+def wait_recorded(session: zenoh.Session, run: str, k: int, rec: subprocess.Popen[str]) -> None:
+    """Until the recorder of ``run`` took node 0's state of round ``k``, as it
+    answers on ``recorder/heard`` (at most 60 s)."""
+    deadline = time.monotonic() + 60
+    while True:
+        assert rec.poll() is None and time.monotonic() < deadline, f"the recorder never took round {k}"
+        replies = [r.ok for r in session.get(keys.heard_selector(run, [0], k), timeout=5.0) if r.ok]
+        if replies and decode_heard(replies[0].payload.to_bytes())[0].last >= k:
+            return
+        time.sleep(0.05)
 
 
 class Background:
@@ -155,7 +150,7 @@ def states_by_round(path: Path, n: int, rounds: int) -> tuple[np.ndarray, dict[s
 def recorded(router: tuple[zenoh.Session, str], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     session, endpoint = router
     tmp = tmp_path_factory.mktemp("rec")
-    p = prepared()
+    p = prepared(feed_scenario())
     feed = reference_feed(p, "rt")
     out, rrd = tmp / "rt.mcap", tmp / "rt.rrd"
     procs = Procs()
@@ -171,6 +166,7 @@ def recorded(router: tuple[zenoh.Session, str], tmp_path_factory: pytest.TempPat
     return {"p": p, "feed": feed, "out": out, "rrd": rrd, "stderr": err, "published": pub.published}
 
 
+@pytest.mark.swarm
 def test_round_trip_reproduces_the_published_trajectory(recorded: dict[str, Any]) -> None:
     p, feed = recorded["p"], recorded["feed"]
     x, seen = states_by_round(recorded["out"], p.topo.n, p.rounds)
@@ -187,6 +183,7 @@ def test_round_trip_reproduces_the_published_trajectory(recorded: dict[str, Any]
     assert counts is not None and counts["cpu_s"] > 0  # the recorder's cost, for the bench
 
 
+@pytest.mark.swarm
 def test_info_matches_the_core_checks(recorded: dict[str, Any]) -> None:
     r = dbmc("info", str(recorded["out"]), "--json")
     assert r.returncode == 0, r.stderr
@@ -215,6 +212,7 @@ def test_info_matches_the_core_checks(recorded: dict[str, Any]) -> None:
     assert "decoding every state" not in text.stderr  # the fast path: summary and recorder/rounds
 
 
+@pytest.mark.swarm
 def test_info_from_the_summary_equals_info_from_every_state(recorded: dict[str, Any]) -> None:
     """The fast path (summary section, metadata, recorder/rounds) gives what
     decoding every state gives, to the bit; per-round figures that cannot
@@ -250,6 +248,7 @@ def test_blueprint_has_no_node_legend_and_a_lag_panel_only_live() -> None:
     assert all("[km]" in v.name for v in replay if v.origin != "/events")
 
 
+@pytest.mark.swarm
 def test_info_exits_1_when_a_theorem_check_failed(router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
     # PT with h = 2 and a coarse Δ = 0.05 is not exact at T̄: its one check fails.
     session, endpoint = router
@@ -259,8 +258,7 @@ def test_info_exits_1_when_a_theorem_check_failed(router: tuple[zenoh.Session, s
         "protocol": {"kind": "pt", "Tbar": 1.0, "h": 2, "gamma": 1.0},
         "run": {"duration": 1.5, "dt": 0.05},
     }
-    sc = scenario.from_dict(data)
-    feed = reference_feed(scenario.prepare(sc, scenario.build_graph(sc.graph)), "ptc")
+    feed = reference_feed(prepared(data), "ptc")
     out = tmp_path / "ptc.mcap"
     procs = Procs()
     pub = Publisher(session, "ptc", feed.describe, feed.truths)
@@ -278,6 +276,7 @@ def test_info_exits_1_when_a_theorem_check_failed(router: tuple[zenoh.Session, s
     assert dbmc("info", str(out), "--json").returncode == 1
 
 
+@pytest.mark.swarm
 def test_rrd_holds_the_expected_entities(recorded: dict[str, Any]) -> None:
     rrd = recorded["rrd"]
     assert not rrd.with_name(rrd.name + ".part").exists()
@@ -307,6 +306,7 @@ def test_rrd_holds_the_expected_entities(recorded: dict[str, Any]) -> None:
         assert f"{entity}:" in stats.stdout, entity
 
 
+@pytest.mark.swarm
 def test_replay_republished_and_recorded_again_gives_the_same_info(
     recorded: dict[str, Any], router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
 ) -> None:
@@ -343,13 +343,14 @@ def test_replay_republished_and_recorded_again_gives_the_same_info(
     assert stats.returncode == 0 and "/errors/e:" in stats.stdout
 
 
+@pytest.mark.swarm
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_finishes_the_file(
     sig: signal.Signals, router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
 ) -> None:
     session, endpoint = router
     run = f"sig{int(sig)}"
-    p = prepared(n=20, duration=20.0, change=None)
+    p = prepared(feed_scenario(n=20, duration=20.0, change=None))
     feed = reference_feed(p, run)
     out = tmp_path / "s.mcap"
     pub = Publisher(session, run, feed.describe, feed.truths)
@@ -358,7 +359,7 @@ def test_signal_finishes_the_file(
         rec = recorder(procs, endpoint, run, out, "--rrd", str(tmp_path / "s.rrd"))
         pub.wait_recorder(30)
         bg = Background(pub, feed, round_period=0.002)
-        time.sleep(1.5)
+        wait_recorded(session, run, 100, rec)  # well into the run
         os.killpg(rec.pid, sig)
         err = finish(rec)
     finally:
@@ -379,11 +380,12 @@ def test_signal_finishes_the_file(
     assert (tmp_path / "s.rrd").exists()
 
 
+@pytest.mark.swarm
 def test_sigkill_leaves_a_file_readable_to_its_last_chunk(
     router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
 ) -> None:
     session, endpoint = router
-    p = prepared(n=30, duration=30.0, change=None)
+    p = prepared(feed_scenario(n=30, duration=30.0, change=None))
     feed = reference_feed(p, "kill")
     out = tmp_path / "k.mcap"
     pub = Publisher(session, "kill", feed.describe, feed.truths)
@@ -419,6 +421,7 @@ def test_sigkill_leaves_a_file_readable_to_its_last_chunk(
     assert not s["recording"]["finished"] and s["states"]["recorded"] == read
 
 
+@pytest.mark.swarm
 def test_bad_files_get_a_clear_error(
     recorded: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -456,11 +459,12 @@ def test_bad_files_get_a_clear_error(
     assert 0 < s["states"]["recorded"] < recorded["feed"].x.size
 
 
+@pytest.mark.swarm
 def test_malformed_messages_are_kept_and_counted(
     router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
 ) -> None:
     session, endpoint = router
-    p = prepared(n=10, duration=0.5, change=None)
+    p = prepared(feed_scenario(n=10, duration=0.5, change=None))
     feed = reference_feed(p, "bad")
     out = tmp_path / "b.mcap"
     pub = Publisher(session, "bad", feed.describe, feed.truths)
@@ -478,6 +482,7 @@ def test_malformed_messages_are_kept_and_counted(
     assert s["states"]["recorded"] == feed.x.size and s["states"]["lost"] == 0
 
 
+@pytest.mark.swarm
 def test_serve_web_on_loopback(recorded: dict[str, Any], procs: Procs) -> None:
     web, grpc = net.free_port(), net.free_port()
     rp = procs.start(
@@ -506,6 +511,7 @@ def test_serve_web_on_loopback(recorded: dict[str, Any], procs: Procs) -> None:
     rp.communicate(timeout=30)
 
 
+@pytest.mark.swarm
 def test_user_mistakes_get_clear_errors(router: tuple[zenoh.Session, str], tmp_path: Path) -> None:
     _, endpoint = router
     r = dbmc("record", "--spawn", "--connect", endpoint, "--run", "x", "--out", str(tmp_path / "x.mcap"))
@@ -540,12 +546,11 @@ def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path,
     the same MCAP messages, counts and live rounds, across a truth change, states
     before any truth, rounds out of order, a malformed and a foreign message; with
     either writer, each writing the publish time it documents."""
-    from dbmc import keys
     from recorder.mcaplog import McapLog
     from recorder.record import Recorder
     from recorder.stream import LiveView
 
-    p = prepared(n=30, duration=1.0, change=0.5)
+    p = prepared(feed_scenario(n=30, duration=1.0, change=0.5))
     feed = reference_feed(p, "eq")
     first, second = feed.truths
     rng = np.random.default_rng(7)
@@ -610,9 +615,12 @@ def test_arrival_is_when_the_router_stamped_the_sample(router: tuple[zenoh.Sessi
     _, endpoint = router
     with net.open_client(endpoint, 10) as pub_s, net.open_client(endpoint, 10) as sub_s:
         sub = sub_s.declare_subscriber("lagtest/x", zenoh.handlers.FifoChannel(16))
-        time.sleep(0.5)  # the subscription reaches the router
-        pub_s.put("lagtest/x", b"1")
+        pub = pub_s.declare_publisher("lagtest/x")
         deadline = time.monotonic() + 10
+        while not pub.matching_status.matching:  # the subscription reaches the router
+            assert time.monotonic() < deadline, "the subscription never reached the router"
+            time.sleep(0.01)
+        pub.put(b"1")
         sample = sub.try_recv()
         while sample is None and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -623,10 +631,9 @@ def test_arrival_is_when_the_router_stamped_the_sample(router: tuple[zenoh.Sessi
         assert 0.35 <= waited < 5.0
 
 
+@pytest.mark.swarm
 def test_view_stopped_by_sigterm_takes_its_viewer_along(recorded: dict[str, Any], procs: Procs) -> None:
     import psutil
-
-    from tests.test_swarm_faults import wait_gone
 
     web, grpc = net.free_port(), net.free_port()
     vp = procs.start(
@@ -650,6 +657,7 @@ def test_view_stopped_by_sigterm_takes_its_viewer_along(recorded: dict[str, Any]
 V_PLUS, BOUND = (220, 60, 60), (240, 160, 0)
 
 
+@pytest.mark.swarm
 def test_view_serve_web_prints_the_url_that_loads_the_recording(
     recorded: dict[str, Any], procs: Procs
 ) -> None:
@@ -698,6 +706,7 @@ def test_view_serve_web_prints_the_url_that_loads_the_recording(
     assert browser.pixels_near(welcome, V_PLUS) == 0 and browser.pixels_near(welcome, BOUND) == 0
 
 
+@pytest.mark.swarm
 def test_foxglove_client_receives_live_states(
     router: tuple[zenoh.Session, str], procs: Procs, tmp_path: Path
 ) -> None:
@@ -712,7 +721,7 @@ def test_foxglove_client_receives_live_states(
     SDK_WS = Subprotocol("foxglove.sdk.v1")
     session, endpoint = router
     run = "fox"
-    p = prepared(n=20, duration=30.0, change=None)
+    p = prepared(feed_scenario(n=20, duration=30.0, change=None))
     feed = reference_feed(p, run)
     port = net.free_port()
     pub = Publisher(session, run, feed.describe, feed.truths)
@@ -767,12 +776,12 @@ def test_far_ahead_states_are_taken_only_just_after_the_link_came_back(tmp_path:
     bridged only within RESYNC_S of the link's return (``relinked_at``, set
     by the orchestrator watch), by the first state after it; a state far
     ahead at any other time is refused."""
-    from dbmc import keys, wire
+    from dbmc import wire
     from recorder.mcaplog import McapLog
     from recorder.record import AHEAD, RESYNC_S, Recorder
     from recorder.stream import LiveView
 
-    p = prepared(n=3, duration=30.0, change=None)
+    p = prepared(feed_scenario(n=3, duration=30.0, change=None))
     feed = reference_feed(p, "gap")
     ids = feed.describe.ids
 
@@ -808,13 +817,11 @@ def test_recorder_heard_gives_each_agents_last_round_count_and_recent_states(
     """``recorder/heard`` (what the orchestrator asks when a host dies on the
     digest path): per agent asked, its last round, the states taken, and its
     states from the round asked among the last ``HEARD`` rounds, in order."""
-    from dbmc import keys
-    from dbmc.messages import decode_heard
     from recorder.mcaplog import McapLog
     from recorder.record import HEARD, Recorder
     from recorder.stream import LiveView
 
-    p = prepared(n=12, duration=2.0, change=None)
+    p = prepared(feed_scenario(n=12, duration=2.0, change=None))
     feed = reference_feed(p, "hr")
     live = LiveView(feed.describe, None, 0.1, 0.3)
     rec = Recorder("hr", feed.describe, McapLog(tmp_path / "h.mcap", "hr"), live)

@@ -6,23 +6,20 @@ graph every state the agents published is in the file."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import tomllib
 from pathlib import Path
 
 import numpy as np
-from mcap.reader import make_reader
+import pytest
 
-from dbmc import scenario, summary
+from dbmc import summary
 from dbmc.simulate import reference
 from recorder.feed import reference_feed
-from recorder.mcaplog import JsonDecoderFactory
 from recorder.stream import rerun_cli
-from tests.helpers import dbmc
+from tests.helpers import ENV, dbmc, prepared, recorded_states
 
-ENV = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-ENV.update(CI="true", RERUN_ANALYTICS="false")
+pytestmark = pytest.mark.swarm
 
 SCENARIO = """
 name = "launch-recorder"
@@ -47,18 +44,6 @@ sources = ["7"]
 """
 
 
-def recorded_states(path: Path, n: int, rounds: int) -> np.ndarray:
-    x = np.full((rounds + 1, n), np.nan)
-    with open(path, "rb") as f:
-        for schema, _, _, d in make_reader(
-            f, decoder_factories=[JsonDecoderFactory()]
-        ).iter_decoded_messages():
-            if schema is not None and schema.name == "dbmc.State":
-                assert np.isnan(x[d["round"], d["index"]]), "duplicate state"
-                x[d["round"], d["index"]] = d["x"]
-    return x
-
-
 def test_launch_records_the_reference_trajectory(tmp_path: Path) -> None:
     scen = tmp_path / "s.toml"
     scen.write_text(SCENARIO)
@@ -71,8 +56,7 @@ def test_launch_records_the_reference_trajectory(tmp_path: Path) -> None:
     doc = json.loads(r.stdout)
     launched = doc["summary"]
     assert doc["collector"]["digests"] > 0 and "states" not in doc["collector"]
-    sc = scenario.from_dict(tomllib.loads(SCENARIO))
-    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    p = prepared(tomllib.loads(SCENARIO))
     x = recorded_states(out, p.topo.n, p.rounds)
     np.testing.assert_array_equal(x, reference_feed(p, "lrt").x)  # every state, every round
     s = json.loads(dbmc("info", str(out), "--json").stdout)
@@ -111,8 +95,7 @@ def test_launch_500_nodes_nothing_lost(tmp_path: Path) -> None:
     # read back, and the summary is the reference's all the same.
     doc = json.loads(r.stdout)
     assert doc["collector"]["digests"] > 0 and "states" not in doc["collector"]
-    sc = scenario.from_dict({"run": {"duration": 0.3, "dt": 0.01}})
-    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    p = prepared({"run": {"duration": 0.3, "dt": 0.01}})
     core = summary.summary(p, reference(p))
     for key in ("checks", "settle_time", "final_max_abs_error", "segments", "e_max0"):
         assert doc["summary"][key] == core[key], key

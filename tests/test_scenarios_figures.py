@@ -42,6 +42,7 @@ def test_rgg_d22_is_in_the_papers_diameter_range() -> None:
     assert 20 <= scenario.prepare(sc, scenario_args.graph_of(sc, None)).truth.diameter <= 23
 
 
+@pytest.mark.swarm
 def test_figures_writes_a_png_per_scenario_and_the_report(tmp_path: Path) -> None:
     only = ["ppt-rgg", "pt-T4-h20-g10", "source-change"]
     r = dbmc(
@@ -66,6 +67,7 @@ def test_figures_writes_a_png_per_scenario_and_the_report(tmp_path: Path) -> Non
     assert "| [ppt-rgg](ppt-rgg.png) | ok | 500 |" in md
 
 
+@pytest.mark.swarm
 def test_a_failing_scenario_is_reported_and_the_rest_go_on(tmp_path: Path) -> None:
     folder = tmp_path / "sc"
     folder.mkdir()
@@ -78,6 +80,7 @@ def test_a_failing_scenario_is_reported_and_the_rest_go_on(tmp_path: Path) -> No
     assert {row["scenario"]: row["status"] for row in rows} == {"bad": "error", "good": "ok"}
 
 
+@pytest.mark.swarm
 def test_sweep_table_plot_and_bound(tmp_path: Path) -> None:
     r = dbmc(
         "sweep",
@@ -101,11 +104,13 @@ def test_sweep_table_plot_and_bound(tmp_path: Path) -> None:
     assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.swarm
 def test_sweep_rejects_a_bad_key_before_running() -> None:
     r = dbmc("sweep", "--vary", "protocol.nope=1,2", "--no-progress")
     assert r.returncode == 2 and "protocol.nope is unknown" in r.stderr
 
 
+@pytest.mark.swarm
 def test_sweep_names_each_failed_run_and_its_checks(tmp_path: Path) -> None:
     # PT with h = 2 is exact at T̄ only with a small Δ (README, "Discretisation
     # and PT"): Δ = 0.05 on a 40-node graph misses it, Δ = 0.001 does not.

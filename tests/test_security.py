@@ -21,22 +21,31 @@ from dbmc import faults, keys, wire
 from dbmc.errors import DbmcError
 from dbmc.messages import Event, Start, Stop
 from net import certs, security
-from tests.test_swarm import (
+from recorder.feed import Publisher, reference_feed
+from recorder.record import REJECT_CAP
+from tests.helpers import (
+    ENV,
     LINE,
     assert_same_trajectory,
+    feed_scenario,
     finish,
+    info,
+    launch,
     prepared,
     reference_of,
-    start,
     wait_agents,
     write,
 )
+
+pytestmark = pytest.mark.swarm
 
 CERTS = [sys.executable, "-m", "dbmc_cli", "certs"]
 
 
 def make_certs(path: Path, hosts: str) -> Path:
-    subprocess.run([*CERTS, str(path), "--hosts", hosts], check=True, capture_output=True, timeout=60)
+    subprocess.run(
+        [*CERTS, str(path), "--hosts", hosts], check=True, capture_output=True, timeout=60, env=ENV
+    )
     return path
 
 
@@ -51,7 +60,7 @@ def test_certs_are_private_signed_by_the_ca_and_named_by_role(tmp_path: Path) ->
         assert "localhost" in san.get_values_for_type(x509.DNSName)
     for f in d.iterdir():
         assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
-    again = subprocess.run([*CERTS, str(d)], capture_output=True, text=True, timeout=60)
+    again = subprocess.run([*CERTS, str(d)], capture_output=True, text=True, timeout=60, env=ENV)
     assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
 
 
@@ -130,26 +139,15 @@ def test_a_secure_run_refuses_outsiders_and_keeps_a_host_to_its_own_keys(
     assert st["recorded"] == st["published"] == 12 * 201 and st["malformed"] == 0
 
 
-# -- without --secure: what a stranger on the router can no longer do --------------------------
 def launch_recorded(
     procs: list[subprocess.Popen[bytes]], sc: Path, tmp_path: Path, *args: str
 ) -> subprocess.Popen[bytes]:
     """``dbmc launch --json`` with a recorder writing tmp_path/run.mcap (no rerun window)."""
-    cmd = [sys.executable, "-m", "dbmc_cli", "launch", "--no-progress", "--json", str(sc), *args]
-    cmd += ["--record", str(tmp_path / "run.mcap"), "--rrd", str(tmp_path / "run.rrd")]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    procs.append(proc)
-    return proc
+    record = ["--record", str(tmp_path / "run.mcap"), "--rrd", str(tmp_path / "run.rrd")]
+    return launch(procs, "--json", str(sc), *args, *record)
 
 
-def info(path: Path) -> dict[str, object]:
-    r = subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", "info", str(path), "--json"], capture_output=True, timeout=120
-    )
-    assert r.stdout, r.stderr
-    return json.loads(r.stdout)
-
-
+# -- without --secure: what a stranger on the router can no longer do --------------------------
 def test_a_forged_ctrl_stop_is_ignored_and_counted_by_hosts_and_recorder(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]], swarm_router: str
 ) -> None:
@@ -200,12 +198,7 @@ def test_a_flood_of_states_that_cannot_belong_to_the_run_is_refused_and_bounded(
     """Rounds beyond the run, duplicates, wrong sizes and 1 MB payloads on a
     recorded run: the states are those published, the error rows one a round,
     and the file grows by a bounded amount whatever the flood."""
-    from recorder.feed import Publisher, reference_feed
-    from recorder.record import REJECT_CAP
-    from tests.test_recorder import ENV
-    from tests.test_recorder import prepared as rec_prepared
-
-    p = rec_prepared(n=10, duration=0.5, change=None)
+    p = prepared(feed_scenario(n=10, duration=0.5, change=None))
     feed = reference_feed(p, "fl")
     out = tmp_path / "fl.mcap"
     session, endpoint = net.open_router()
@@ -261,7 +254,9 @@ def test_a_subscriber_that_never_reads_cannot_stall_the_run(
     )
     endpoint = f"tcp/127.0.0.1:{net.free_port()}"
     npz = tmp_path / "swarm.npz"
-    proc = start(swarm_procs, str(sc), "--json", "--listen", endpoint, "--procs", "2", "--out", str(npz))
+    proc = launch(
+        swarm_procs, str(sc), "--no-record", "--json", "--listen", endpoint, "--procs", "2", "--out", str(npz)
+    )
     deadline = time.monotonic() + 30
     while True:
         try:

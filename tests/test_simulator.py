@@ -6,12 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dbmc import checks, gains, scenario, truth
+from dbmc import checks, gains, truth
 from dbmc.graphs import line, random_geometric
 from dbmc.links import build_links
 from dbmc.perturb import PerturbationSpec
 from dbmc.simulate import SERIES_MIN_POINTS, Event, Simulation, reference, run
 from dbmc.topology import compile_graph
+from tests.helpers import prepared
 
 
 def test_constant_delay_on_a_line_matches_a_hand_computed_recursion() -> None:
@@ -80,10 +81,7 @@ def test_source_change_pins_new_sources_and_reconverges() -> None:
 
 
 def test_paper_ppt_setting_passes_its_checks() -> None:
-    sc = scenario.from_dict(
-        {"protocol": {"kind": "ppt", "Ts": 4.0, "delta": 1e-4}, "run": {"duration": 70.0}}
-    )
-    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    p = prepared({"protocol": {"kind": "ppt", "Ts": 4.0, "delta": 1e-4}, "run": {"duration": 70.0}})
     res = reference(p)
     cks = {c.name: c for c in checks.theorem_checks(res)}
     assert all(c.passed is not False for c in cks.values())
@@ -92,7 +90,7 @@ def test_paper_ppt_setting_passes_its_checks() -> None:
 
 
 def test_perturbed_nominal_stays_in_the_envelope() -> None:
-    sc = scenario.from_dict(
+    p = prepared(
         {
             "graph": {"n": 150, "width": 1.0, "height": 1.0, "radius": 0.2},
             "protocol": {"kind": "nominal", "eta": 20.0},
@@ -101,7 +99,7 @@ def test_perturbed_nominal_stays_in_the_envelope() -> None:
             "run": {"duration": 30.0},
         }
     )
-    res = reference(scenario.prepare(sc, scenario.build_graph(sc.graph)))
+    res = reference(p)
     env = {c.name: c for c in checks.theorem_checks(res)}
     c = env["perturbed: steady |e| within weight envelope (segment 0)"]
     assert c.passed is True and 0 < c.measured < c.bound

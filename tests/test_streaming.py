@@ -19,12 +19,7 @@ from dbmc.segstats import SegmentTracker
 from dbmc.simulate import Result, Trajectory, reference
 from dbmc_cli.main import main
 from recorder.stream import LagStats
-
-
-def prepared(data: dict[str, Any]) -> scenario.Prepared:
-    sc = scenario.from_dict(data)
-    return scenario.prepare(sc, scenario.build_graph(sc.graph))
-
+from tests.helpers import prepared
 
 # -- the reference: the whole per-round series, from every recorded state ----
 

@@ -1,8 +1,6 @@
 """Swarms of real agent-host processes over real Zenoh on loopback: what they
 publish equals the reference simulator, under delays, jitter, loss, source
 changes, foreign traffic and a second swarm on the same router.
-
-The helpers at the top are shared with ``test_swarm_faults.py``.
 """
 
 from __future__ import annotations
@@ -22,12 +20,21 @@ import zenoh
 import net
 from dbmc import keys, wire
 from dbmc.messages import Digest
-from dbmc.scenario import Prepared
-from dbmc.simulate import Result, reference
-from dbmc_cli.main import build_parser
-from orchestrator import scenario_args
+from tests.helpers import (
+    ENV,
+    LINE,
+    assert_same_trajectory,
+    finish,
+    launch,
+    launch_json,
+    prepared,
+    reference_of,
+    total,
+    wait_agents,
+    write,
+)
 
-LAUNCH = [sys.executable, "-m", "dbmc_cli", "launch", "--no-record", "--no-progress"]
+pytestmark = pytest.mark.swarm
 
 RGG = """
 name = "{name}"
@@ -52,23 +59,6 @@ dt = 0.01
 {timeline}
 """
 
-LINE = """
-name = "{name}"
-seed = 3
-sources = ["1"]
-[graph]
-kind = "line"
-n = {n}
-[protocol]
-{protocol}
-[links]
-{links}
-[run]
-duration = {duration}
-dt = {dt}
-{timeline}
-"""
-
 PROTOCOLS = {
     "nominal": ('kind = "nominal"\neta = 5.0', 'kind = "uniform"\nlow = 0.0\nhigh = 10.0'),
     "ppt": ('kind = "ppt"\nTs = 0.5', 'kind = "overestimate"'),
@@ -77,64 +67,7 @@ PROTOCOLS = {
 SOURCE_CHANGE = '[[timeline]]\nt = 1.2\nsources = ["7"]'
 
 
-# -- helpers (also used by test_swarm_faults.py) ------------------------------
-def write(path: Path, template: str, **fields: Any) -> Path:
-    path.write_text(template.format(**fields))
-    return path
-
-
-def prepared(path: Path, *flags: str) -> Prepared:
-    return scenario_args.load(build_parser().parse_args(["simulate", str(path), *flags]))
-
-
-def reference_of(path: Path, *flags: str) -> Result:
-    return reference(prepared(path, *flags))
-
-
-def start(procs: list[subprocess.Popen[bytes]], *args: str) -> subprocess.Popen[bytes]:
-    """``dbmc launch ARGS`` in a session of its own, owned by the reaper."""
-    proc = subprocess.Popen(
-        [*LAUNCH, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True
-    )
-    procs.append(proc)
-    return proc
-
-
-def finish(proc: subprocess.Popen[bytes], timeout: float = 240.0) -> tuple[int, str, str]:
-    out, err = proc.communicate(timeout=timeout)
-    return proc.returncode, out.decode(), err.decode()
-
-
-def launch_json(procs: list[subprocess.Popen[bytes]], *args: str) -> dict[str, Any]:
-    """Run ``dbmc launch --json ARGS`` to its end and return its document."""
-    code, out, err = finish(start(procs, "--json", *args))
-    assert out, f"dbmc launch exited {code} without a report: {err}"
-    doc = json.loads(out)
-    assert doc["reason"] == "done", doc["error"] or err
-    return doc
-
-
-def assert_same_trajectory(npz: Path, ref: Result) -> None:
-    """What the swarm published equals the reference simulator's run."""
-    got = np.load(npz)
-    assert np.array_equal(got["rec_rounds"], ref.rec_rounds)
-    assert np.max(np.abs(got["rec_x"] - ref.rec_x)) <= 1e-12
-    assert np.max(np.abs(got["max_e"] - ref.max_e)) <= 1e-12
-    assert np.max(np.abs(got["min_e"] - ref.min_e)) <= 1e-12
-
-
-def wait_agents(session: zenoh.Session, run: str, n: int, proc: subprocess.Popen[bytes]) -> None:
-    """Until the n agents of ``run`` hold their liveliness tokens (at most 60 s)."""
-    deadline = time.monotonic() + 60
-    while len(list(session.liveliness().get(keys.alive_all(run), timeout=1.0))) < n:
-        assert proc.poll() is None and time.monotonic() < deadline, "the swarm never came up"
-        time.sleep(0.1)
-
-
-def total(doc: dict[str, Any], field: str) -> int:
-    return sum(int(h[field]) for h in doc["hosts"].values())
-
-
+# -- helpers ---------------------------------------------------------------------
 def dropped(doc: dict[str, Any], reason: str) -> int:
     return sum(int(h["dropped"].get(reason, 0)) for h in doc["hosts"].values())
 
@@ -156,7 +89,9 @@ def test_lockstep_swarm_publishes_the_reference_trajectory(
         duration=2.5,
         timeline=SOURCE_CHANGE,
     )
-    doc = launch_json(swarm_procs, str(sc), "--procs", "3", "--out", str(tmp_path / "swarm.npz"))
+    doc = launch_json(
+        swarm_procs, str(sc), "--no-record", "--procs", "3", "--out", str(tmp_path / "swarm.npz")
+    )
     assert_same_trajectory(tmp_path / "swarm.npz", reference_of(sc))
     assert len(doc["hosts"]) == 3
     assert all(h["rounds"] == 250 for h in doc["hosts"].values())
@@ -179,7 +114,9 @@ def test_one_agent_per_host_publishes_the_reference_trajectory(
         dt=0.01,
         timeline='[[timeline]]\nt = 1.0\nsources = ["6"]',
     )
-    doc = launch_json(swarm_procs, str(sc), "--procs", "6", "--out", str(tmp_path / "swarm.npz"))
+    doc = launch_json(
+        swarm_procs, str(sc), "--no-record", "--procs", "6", "--out", str(tmp_path / "swarm.npz")
+    )
     assert_same_trajectory(tmp_path / "swarm.npz", reference_of(sc))
     assert sorted(h["agents"] for h in doc["hosts"].values()) == [1] * 6
 
@@ -198,7 +135,9 @@ def test_lossy_links_still_converge_and_match_the_reference(
         dt=0.01,
         timeline="",
     )
-    doc = launch_json(swarm_procs, str(sc), "--procs", "2", "--out", str(tmp_path / "swarm.npz"))
+    doc = launch_json(
+        swarm_procs, str(sc), "--no-record", "--procs", "2", "--out", str(tmp_path / "swarm.npz")
+    )
     ref = reference_of(sc)
     assert_same_trajectory(tmp_path / "swarm.npz", ref)
     assert doc["summary"]["final_max_abs_error"] < 1e-6
@@ -221,7 +160,9 @@ def test_realtime_swarm_converges_within_the_ppt_band(
         dt=0.05,
         timeline="",
     )
-    doc = launch_json(swarm_procs, str(sc), "--clock", "realtime", "--speed", "2", "--procs", "2")
+    doc = launch_json(
+        swarm_procs, str(sc), "--no-record", "--clock", "realtime", "--speed", "2", "--procs", "2"
+    )
     s = doc["summary"]
     assert s["final_max_abs_error"] <= s["band"]
     for h in doc["hosts"].values():
@@ -247,9 +188,10 @@ def test_two_swarms_on_one_router_never_see_each_other(
     )
     runs = {"iso-a": "1", "iso-b": "2"}
     procs = {
-        run: start(
+        run: launch(
             swarm_procs,
             str(sc),
+            "--no-record",
             "--json",
             "--connect",
             swarm_router,
@@ -315,7 +257,7 @@ def test_malformed_and_foreign_messages_are_dropped_and_counted(
     npz = tmp_path / "swarm.npz"
     args = ["--json", "--connect", swarm_router, "--run-id", "inj", "--procs", "2", "--out", str(npz)]
     args += ["--on-host-failure", "stop"]  # a run that can see no fault: followed from the digests
-    proc = start(swarm_procs, str(sc), *args)
+    proc = launch(swarm_procs, str(sc), "--no-record", *args)
     with zenoh.open(net.config("client", connect=swarm_router)) as session:
         wait_agents(session, "inj", len(ids), proc)
         injected = 0
@@ -347,7 +289,7 @@ def test_malformed_ctrl_start_and_stop_are_dropped_and_counted(
     ids = prepared(sc).topo.ids
     npz = tmp_path / "swarm.npz"
     args = ["--json", "--connect", swarm_router, "--run-id", "ctl", "--procs", "2", "--out", str(npz)]
-    proc = start(swarm_procs, str(sc), *args)
+    proc = launch(swarm_procs, str(sc), "--no-record", *args)
     bad = [b"", b"{not json", b'{"t0": "soon"}', b'{"reason": 5, "published": -1}', b"[1]", b'{"t0": NaN}']
     with zenoh.open(net.config("client", connect=swarm_router)) as session:
         wait_agents(session, "ctl", len(ids), proc)
@@ -380,17 +322,19 @@ def test_host_auto_claims_free_slices_of_an_external_hosts_launch(
     )
     budget = ("--set", "run.record_budget_mb=0.02")
     npz = tmp_path / "auto.npz"
-    launch = start(
-        swarm_procs, str(sc), *budget, "--json", "--connect", swarm_router, "--run-id", "auto",
+    orchestrator = launch(
+        swarm_procs, str(sc), "--no-record", *budget, "--json", "--connect", swarm_router, "--run-id", "auto",
         "--procs", "2", "--external-hosts", "--out", str(npz), "--on-host-failure", "stop",
     )
     agent = [sys.executable, "-m", "agent", "--connect", swarm_router, "--run", "auto", "--host", "auto"]
     hosts = [
-        subprocess.Popen(agent, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        subprocess.Popen(
+            agent, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, start_new_session=True
+        )
         for _ in range(3)
     ]
     swarm_procs.extend(hosts)
-    _, out, err = finish(launch)
+    _, out, err = finish(orchestrator)
     doc = json.loads(out)
     assert doc["reason"] == "done", doc["error"] or err
     ref = reference_of(sc, *budget)

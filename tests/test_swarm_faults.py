@@ -20,9 +20,7 @@ import yaml
 from agent import host as agent_host
 from dbmc_cli.main import build_parser
 from recorder import record as recorder_record
-from tests.test_swarm import LINE, finish, start, write
-
-ROOT = Path(__file__).resolve().parent.parent
+from tests.helpers import ENV, LINE, ROOT, Rounds, finish, launch, listen, wait_gone, write
 
 #: A run far longer than any test waits: it ends by the fault under test.
 ENDLESS = {
@@ -50,29 +48,15 @@ def hosts_of(proc: subprocess.Popen[bytes], count: int, timeout: float = 60.0) -
     raise AssertionError(f"{count} agent hosts never started")
 
 
-def wait_gone(pids: list[int], timeout: float = 15.0) -> list[int]:
-    """PIDs still alive (not zombies) after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        alive = []
-        for pid in pids:
-            try:
-                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
-                    alive.append(pid)
-            except psutil.NoSuchProcess:
-                pass
-        if not alive or time.monotonic() > deadline:
-            return alive
-        time.sleep(0.1)
-
-
+@pytest.mark.swarm
 def test_startup_timeout_names_the_missing_agents(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]], swarm_router: str
 ) -> None:
     sc = write(tmp_path / "s.toml", LINE, **{**ENDLESS, "duration": 1.0})
-    proc = start(
+    proc = launch(
         swarm_procs,
         str(sc),
+        "--no-record",
         "--connect",
         swarm_router,
         "--run-id",
@@ -88,6 +72,7 @@ def test_startup_timeout_names_the_missing_agents(
         [sys.executable, "-m", "agent", "--connect", swarm_router, "--run", "late", "--host", "h0"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        env=ENV,
         start_new_session=True,
     )
     swarm_procs.append(h0)
@@ -99,13 +84,16 @@ def test_startup_timeout_names_the_missing_agents(
     h0.wait(timeout=30)  # it leaves with the orchestrator, on its own
 
 
+@pytest.mark.swarm
 def test_a_killed_host_is_reported_by_name(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
 ) -> None:
-    sc = write(tmp_path / "s.toml", LINE, **ENDLESS)
-    proc = start(swarm_procs, str(sc), "--procs", "2", "--on-host-failure", "stop")
+    sc, ep = write(tmp_path / "s.toml", LINE, **ENDLESS), listen()
+    args = ["--no-record", "--listen", ep, "--run-id", "hkill", "--procs", "2", "--on-host-failure", "stop"]
+    proc = launch(swarm_procs, str(sc), *args)
     kids = hosts_of(proc, 2)
-    time.sleep(1.0)  # well into the run
+    with Rounds(ep, "hkill") as rounds:
+        rounds.wait(100, proc=proc)  # well into the run
     victim = next(k for k in kids if "h1" in k.cmdline())
     victim.send_signal(signal.SIGKILL)
     code, _, err = finish(proc, timeout=60)
@@ -115,14 +103,16 @@ def test_a_killed_host_is_reported_by_name(
     assert wait_gone([k.pid for k in kids]) == []
 
 
+@pytest.mark.swarm
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_stops_every_process(
     signum: signal.Signals, tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
 ) -> None:
-    sc = write(tmp_path / "s.toml", LINE, **ENDLESS)
-    proc = start(swarm_procs, str(sc), "--procs", "3")
+    sc, ep = write(tmp_path / "s.toml", LINE, **ENDLESS), listen()
+    proc = launch(swarm_procs, str(sc), "--no-record", "--listen", ep, "--run-id", "intr", "--procs", "3")
     kids = hosts_of(proc, 3)
-    time.sleep(1.0)
+    with Rounds(ep, "intr") as rounds:
+        rounds.wait(100, proc=proc)
     pids = [proc.pid, *(k.pid for k in kids)]
     proc.send_signal(signum)
     code, _, err = finish(proc, timeout=60)

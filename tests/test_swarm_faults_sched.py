@@ -7,9 +7,7 @@ Each case is one small, short swarm; together they stay near a minute.
 
 from __future__ import annotations
 
-import json
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +16,9 @@ import pytest
 
 from dbmc.faults import PublishPlan
 from dbmc.summary import summary
-from tests.test_swarm import finish, launch_json, prepared, total, write
+from tests.helpers import launch_json, prepared, total, write
+
+pytestmark = pytest.mark.swarm
 
 GRID = """
 name = "{name}"
@@ -114,25 +114,14 @@ def assert_same_with_nan(npz: Path, p: object) -> None:
         assert np.max(np.abs(have[ok] - want[ok]), initial=0.0) <= 1e-12, name
 
 
-def launch_recorded(procs: list[subprocess.Popen[bytes]], *args: str) -> dict[str, Any]:
-    """``launch_json`` with the recorder on (``--record`` in ``args``)."""
-    cmd = [sys.executable, "-m", "dbmc_cli", "launch", "--no-progress", "--json", *args]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    procs.append(proc)
-    code, out, err = finish(proc)
-    assert out, f"dbmc launch exited {code} without a report: {err}"
-    doc = json.loads(out)
-    assert doc["reason"] == "done", doc["error"] or err
-    return doc
-
-
 def check_case(
     tmp_path: Path, procs: list[subprocess.Popen[bytes]], sc: Path, n_procs: int, *extra: str
 ) -> dict[str, Any]:
-    run = launch_recorded if "--record" in extra else launch_json
-    doc = run(procs, str(sc), "--procs", str(n_procs), "--out", str(tmp_path / "swarm.npz"), *extra)
+    record = [] if "--record" in extra else ["--no-record"]
+    npz = tmp_path / "swarm.npz"
+    doc = launch_json(procs, str(sc), *record, "--procs", str(n_procs), "--out", str(npz), *extra)
     p = prepared(sc)
-    assert_same_with_nan(tmp_path / "swarm.npz", p)
+    assert_same_with_nan(npz, p)
     from dbmc.simulate import reference
 
     want = summary(p, reference(p))

@@ -12,41 +12,17 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import psutil
+import pytest
 
-import net
 from agent.host import DIGEST_ROUNDS
-from dbmc import keys, wire
-from tests.test_swarm import finish
+from tests.helpers import ENV, HOST_DEATH, Rounds, finish, info, launch, listen
 
-SCENARIO = """
-name = "death"
-seed = 5
-sources = ["1"]
-[graph]
-kind = "rgg"
-n = 30
-width = 2.0
-height = 1.0
-radius = 0.4
-seed = 2
-[protocol]
-kind = "ppt"
-Ts = 0.5
-[initial]
-kind = "overestimate"
-[links]
-delay = 1
-[run]
-duration = 25.0
-dt = 0.01
-run_id = "death"
-"""
+pytestmark = pytest.mark.swarm
 
 
 def kill_host_mid_run(
@@ -55,22 +31,11 @@ def kill_host_mid_run(
     """Launch a 3-host swarm, SIGKILL host h1 once round 200 is published,
     and return the exit code, the --json document and stderr."""
     sc = tmp_path / "death.toml"
-    sc.write_text(SCENARIO)
-    endpoint = f"tcp/127.0.0.1:{net.free_port()}"
-    cmd = [sys.executable, "-m", "dbmc_cli", "launch", str(sc), "--procs", "3", "--no-progress", "--json",
-           "--listen", endpoint, *flags]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    procs.append(proc)
-    reached = []
-    with net.open_client(endpoint, 30.0) as session:
-        sub = session.declare_subscriber(
-            keys.states("death"), lambda s: reached.append(wire.decode(s.payload.to_bytes()).round)
-        )
-        deadline = time.monotonic() + 60
-        while not (reached and max(reached) >= 200):
-            assert proc.poll() is None and time.monotonic() < deadline, "the swarm never reached round 200"
-            time.sleep(0.02)
-        sub.undeclare()
+    sc.write_text(HOST_DEATH)
+    endpoint = listen()
+    proc = launch(procs, str(sc), "--procs", "3", "--json", "--listen", endpoint, *flags)
+    with Rounds(endpoint, "death") as rounds:
+        rounds.wait(200, proc=proc)
     victim = next(
         c for c in psutil.Process(proc.pid).children(recursive=True) if "h1" in c.cmdline()
     )
@@ -106,7 +71,7 @@ def test_a_killed_host_becomes_a_crash_and_kill_and_the_run_replays(
     out = subprocess.run(
         [sys.executable, "-m", "dbmc_cli", "simulate", str(tmp_path / "death.toml"), "--replay-faults",
          str(mcap), "--out", str(replay), "--no-progress", "--json"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=120, env=ENV,
     )
     assert out.returncode in (0, 1), out.stderr
     got, want = np.load(npz), np.load(replay)
@@ -115,11 +80,7 @@ def test_a_killed_host_becomes_a_crash_and_kill_and_the_run_replays(
         assert np.array_equal(np.isnan(a), np.isnan(b)), name
         assert np.nanmax(np.abs(a - b)) <= 1e-12, name
     assert np.isnan(got["rec_x"][-1]).sum() == len(failure["agents"])
-    info = subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", "info", str(mcap), "--json"], capture_output=True, text=True,
-        timeout=120,
-    )
-    shown = json.loads(info.stdout)
+    shown = info(mcap)
     assert [f["fault"] for f in shown["faults"]] == [f["fault"] for f in doc["summary"]["faults"]]
     assert [f["recovery"] for f in shown["faults"]] == [f["recovery"] for f in doc["summary"]["faults"]]
     assert shown["states"]["lost"] == 0 and shown["states"]["missing"] == 0

@@ -14,23 +14,22 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import psutil
+import pytest
 
 import net
-from dbmc import keys, wire
-from net import security
-from tests.test_swarm import finish
-from tests.test_swarm_host_death import SCENARIO
+from tests.helpers import ENV, HOST_DEATH, Rounds, finish, info, launch
+
+pytestmark = pytest.mark.swarm
 
 RUN = "rejoin"
 #: Long enough in rounds that the rejoin (death, detection, a new process's
 #: start-up: seconds) comes well before the last round on a fast machine.
-LONG = SCENARIO.replace("duration = 25.0", "duration = 60.0").replace('"death"', f'"{RUN}"')
+LONG = HOST_DEATH.replace("duration = 25.0", "duration = 60.0").replace('"death"', f'"{RUN}"')
 #: ``dbmc agent`` imports every subcommand (seconds on a loaded machine), so
 #: the rejoin that must come in time is started as ``python -m agent``, the
 #: same program; the refusals go through ``dbmc agent``.
@@ -41,7 +40,7 @@ AGENT = [sys.executable, "-m", "agent"]
 DBMC_AGENT = [sys.executable, "-m", "dbmc_cli", "agent"]
 
 
-def launch(
+def launched(
     tmp_path: Path, procs: list[subprocess.Popen[bytes]], text: str, *flags: str, secure: Path | None = None
 ) -> tuple[subprocess.Popen[bytes], str, Path]:
     """``dbmc launch --json`` of the scenario ``text`` on 3 hosts, once round
@@ -50,20 +49,10 @@ def launch(
     sc = tmp_path / "rejoin.toml"
     sc.write_text(text)
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{net.free_port()}"
-    cmd = [sys.executable, "-m", "dbmc_cli", "launch", str(sc), "--procs", "3", "--no-progress", "--json",
-           "--listen", endpoint, *flags, *(["--secure", str(secure)] if secure else [])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-    procs.append(proc)
-    reached: list[int] = []
-    with net.open_client(endpoint, 30.0, secure=security.of(secure, "recorder")) as session:
-        sub = session.declare_subscriber(
-            keys.states(RUN), lambda s: reached.append(wire.decode(s.payload.to_bytes()).round)
-        )
-        deadline = time.monotonic() + 60
-        while not (reached and max(reached) >= 200):
-            assert proc.poll() is None and time.monotonic() < deadline, "the swarm never reached round 200"
-            time.sleep(0.02)
-        sub.undeclare()
+    proc = launch(procs, str(sc), "--procs", "3", "--json", "--listen", endpoint, *flags,
+                  *(["--secure", str(secure)] if secure else []))
+    with Rounds(endpoint, RUN, secure) as rounds:
+        rounds.wait(200, proc=proc)
     return proc, endpoint, sc
 
 
@@ -77,7 +66,9 @@ def rejoin(
 ) -> tuple[int, str]:
     """``program --rejoin`` for ``host`` to its end: exit code and stderr."""
     cmd = [*program, "--connect", endpoint, "--run", RUN, "--host", host, "--rejoin", "--config-timeout", "9"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV, start_new_session=True
+    )
     procs.append(proc)
     _, err = proc.communicate(timeout=120)
     return proc.returncode, err.decode()
@@ -113,7 +104,7 @@ def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by:
     sim = subprocess.run(
         [sys.executable, "-m", "dbmc_cli", "simulate", str(sc), "--replay-faults", str(mcap), "--out",
          str(replay), "--no-progress", "--json"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=120, env=ENV,
     )
     assert sim.returncode == code, sim.stderr  # the same theorem checks pass and fail
     # Every check passes, the V± ones over the delay window of the restart's segment too.
@@ -125,11 +116,7 @@ def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by:
         assert np.array_equal(np.isnan(a), np.isnan(b)), name
         assert np.nanmax(np.abs(a - b)) <= 1e-12, name
     assert not np.isnan(got["rec_x"][-1]).any()  # every agent is back
-    shown = subprocess.run(
-        [sys.executable, "-m", "dbmc_cli", "info", str(mcap), "--json"], capture_output=True, text=True,
-        timeout=120,
-    )
-    shown = json.loads(shown.stdout)
+    shown = info(mcap)
     assert [f["fault"] for f in shown["faults"]] == [f["fault"] for f in faults]
     assert shown["states"]["lost"] == 0 and shown["states"]["missing"] == 0
     assert shown["states"]["recorded"] == doc["published"]
@@ -138,8 +125,8 @@ def check_rejoined(tmp_path: Path, sc: Path, code: int, doc: dict[str, Any], by:
 def test_restart_hosts_brings_a_killed_host_back_and_the_run_replays(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
 ) -> None:
-    proc, _, sc = launch(tmp_path, swarm_procs, LONG, "--restart-hosts", "--out", str(tmp_path / "swarm.npz"),
-                         "--record", str(tmp_path / "run.mcap"))
+    proc, _, sc = launched(tmp_path, swarm_procs, LONG, "--restart-hosts", "--out",
+                           str(tmp_path / "swarm.npz"), "--record", str(tmp_path / "run.mcap"))
     kill_h1(proc)
     code, doc, _ = report(proc)
     check_rejoined(tmp_path, sc, code, doc, "--restart-hosts")
@@ -148,8 +135,8 @@ def test_restart_hosts_brings_a_killed_host_back_and_the_run_replays(
 def test_a_host_started_with_rejoin_brings_a_killed_host_back_and_the_run_replays(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
 ) -> None:
-    proc, endpoint, sc = launch(tmp_path, swarm_procs, LONG, "--out", str(tmp_path / "swarm.npz"), "--record",
-                                str(tmp_path / "run.mcap"))
+    proc, endpoint, sc = launched(tmp_path, swarm_procs, LONG, "--out", str(tmp_path / "swarm.npz"),
+                                  "--record", str(tmp_path / "run.mcap"))
     kill_h1(proc)
     # At once: it asks again while h1's kill is still to take effect.
     status, err = rejoin(swarm_procs, endpoint, "h1")
@@ -161,7 +148,7 @@ def test_a_host_started_with_rejoin_brings_a_killed_host_back_and_the_run_replay
 def test_a_rejoin_of_a_live_or_unknown_host_is_refused_in_one_line(
     tmp_path: Path, swarm_procs: list[subprocess.Popen[bytes]]
 ) -> None:
-    proc, endpoint, _ = launch(tmp_path, swarm_procs, LONG, "--no-record")
+    proc, endpoint, _ = launched(tmp_path, swarm_procs, LONG, "--no-record")
     for host, why, program in (("h9", "has no host 'h9'", AGENT), ("h1", "is alive", DBMC_AGENT)):
         status, err = rejoin(swarm_procs, endpoint, host, program)
         assert status == 2 and len(err.strip().splitlines()) == 1, err
@@ -177,9 +164,9 @@ def test_a_secure_run_lets_a_killed_host_rejoin(
     answer the hold, and the restarted host is back to the last round."""
     certs = tmp_path / "certs"
     made = subprocess.run([*DBMC_AGENT[:-1], "certs", str(certs), "--hosts", "h0,h1,h2"], capture_output=True,
-                          timeout=60)
+                          timeout=60, env=ENV)
     assert made.returncode == 0, made.stderr
-    proc, _, _ = launch(tmp_path, swarm_procs, LONGER, "--restart-hosts", "--no-record", secure=certs)
+    proc, _, _ = launched(tmp_path, swarm_procs, LONGER, "--restart-hosts", "--no-record", secure=certs)
     kill_h1(proc)
     _, doc, _ = report(proc)
     (failure,) = doc["host_failures"]

@@ -7,10 +7,10 @@ import networkx as nx
 import numpy as np
 import pytest
 from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from dbmc import truth
 from dbmc.topology import compile_graph
+from tests.helpers import connected_graphs
 
 
 def graph(edges: list[tuple[str, str, float]]) -> nx.Graph:
@@ -75,22 +75,6 @@ def test_zeta_undefined_when_every_neighbour_is_a_parent() -> None:
     tr = truth.compute(topo, ("s",))
     assert tr.zeta is None
     assert tr.gain_window == (1.0, float("inf"))
-
-
-@st.composite
-def connected_graphs(draw: st.DrawFn) -> tuple[nx.Graph, tuple[str, ...]]:
-    n = draw(st.integers(2, 14))
-    g = nx.Graph()
-    weights = st.one_of(st.integers(1, 4).map(float), st.floats(0.1, 5.0))
-    for i in range(1, n):
-        g.add_edge(str(i), str(draw(st.integers(0, i - 1))), weight=draw(weights))
-    for _ in range(draw(st.integers(0, n))):
-        a, b = draw(st.integers(0, n - 1)), draw(st.integers(0, n - 1))
-        if a != b:
-            g.add_edge(str(a), str(b), weight=draw(weights))
-    k = draw(st.integers(1, n - 1))
-    sources = tuple(sorted(draw(st.sets(st.sampled_from(sorted(g.nodes)), min_size=k, max_size=k))))
-    return g, sources
 
 
 @settings(max_examples=60, deadline=None)
