@@ -81,6 +81,7 @@ def run_swarm(p: scenario.Prepared, sets: list[AgentSet], seed: int) -> np.ndarr
     return seen
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hosts", [24, 3, 1], ids=["K=1", "3 sets", "one set"])
 def test_agent_sets_reproduce_the_reference(hosts: int) -> None:
     p = prepared(agents_scenario(delay=2, jitter=2, loss=0.1))

@@ -136,6 +136,7 @@ def test_sizes_past_the_machine_are_refused_fast(
     assert files_in(in_tmp) == set()
 
 
+@pytest.mark.slow
 def test_a_long_line_is_laid_out_in_linear_time() -> None:
     """The layers of a 200,000-node line (D(G) = 200,000) in one ordered
     sweep; D(G) vectorised passes took minutes (O(n²))."""

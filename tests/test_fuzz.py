@@ -52,6 +52,7 @@ def test_wire_decode_returns_a_state_or_a_wire_error(data: bytes) -> None:
     assert wire.encode(s) == data
 
 
+@pytest.mark.slow
 @FAST
 @given(st.lists(near_valid_state().filter(lambda b: len(b) == wire.SIZE), max_size=8))
 def test_decode_many_agrees_with_decode(msgs: list[bytes]) -> None:
@@ -176,6 +177,7 @@ def load(data: dict[str, Any]) -> None:
         scenario_args.prepare_checked(sc, None)
 
 
+@pytest.mark.slow
 @FAST
 @given(scenario_dicts())
 def test_any_scenario_dict_is_a_scenario_or_a_dbmc_error(data: dict[str, Any]) -> None:
@@ -185,6 +187,7 @@ def test_any_scenario_dict_is_a_scenario_or_a_dbmc_error(data: dict[str, Any]) -
         assert str(exc) and "\n" not in str(exc)
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.one_of(st.binary(max_size=200), st.text(max_size=200).map(str.encode)))
 def test_any_scenario_file_is_a_scenario_or_a_dbmc_error(tmp_path: Path, data: bytes) -> None:

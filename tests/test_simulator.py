@@ -51,6 +51,7 @@ def test_reordering_changes_nothing_bit_for_bit() -> None:
     np.testing.assert_array_equal(a.bounds[0], b.bounds[0])
 
 
+@pytest.mark.slow
 def test_recording_stays_within_the_memory_budget() -> None:
     topo = compile_graph(line(50))
     sim = Simulation(topo, gains.Nominal(2.0), ["1"], np.full(50, 100.0), 0.01)

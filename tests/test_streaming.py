@@ -323,6 +323,7 @@ def peak_bytes(rounds: int) -> int:
     return peak
 
 
+@pytest.mark.slow
 def test_simulate_memory_does_not_grow_with_the_run() -> None:
     """Three times the rounds, the same peak (per-round arrays gave 56 B a
     round: 2.2 MB more here)."""
