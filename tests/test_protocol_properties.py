@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import networkx as nx
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dbmc import checks, gains, truth
 from dbmc.simulate import Simulation, run
 from dbmc.topology import compile_graph
+from tests.helpers import connected_graphs
 
-from .test_truth import connected_graphs
+pytestmark = pytest.mark.slow
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dbmc import checks, gains, scenario, truth
+from dbmc import checks, gains, truth
 from dbmc.graphs import line, random_geometric
 from dbmc.links import build_links
 from dbmc.perturb import PerturbationSpec
@@ -14,6 +14,7 @@ from dbmc.simulate import Simulation, reference, run
 from dbmc.timeline import TimelineEvent
 from dbmc.topology import compile_graph
 from dbmc.trajectory import SERIES_MIN_POINTS
+from tests.helpers import prepared
 
 
 def test_constant_delay_on_a_line_matches_a_hand_computed_recursion() -> None:
@@ -52,6 +53,7 @@ def test_reordering_changes_nothing_bit_for_bit() -> None:
     np.testing.assert_array_equal(a.bounds[0], b.bounds[0])
 
 
+@pytest.mark.slow
 def test_recording_stays_within_the_memory_budget() -> None:
     topo = compile_graph(line(50))
     sim = Simulation(topo, gains.Nominal(2.0), ["1"], np.full(50, 100.0), 0.01)
@@ -82,10 +84,7 @@ def test_source_change_pins_new_sources_and_reconverges() -> None:
 
 
 def test_paper_ppt_setting_passes_its_checks() -> None:
-    sc = scenario.from_dict(
-        {"protocol": {"kind": "ppt", "Ts": 4.0, "delta": 1e-4}, "run": {"duration": 70.0}}
-    )
-    p = scenario.prepare(sc, scenario.build_graph(sc.graph))
+    p = prepared({"protocol": {"kind": "ppt", "Ts": 4.0, "delta": 1e-4}, "run": {"duration": 70.0}})
     res = reference(p)
     cks = {c.name: c for c in checks.theorem_checks(res)}
     assert all(c.passed is not False for c in cks.values())
@@ -94,7 +93,7 @@ def test_paper_ppt_setting_passes_its_checks() -> None:
 
 
 def test_perturbed_nominal_stays_in_the_envelope() -> None:
-    sc = scenario.from_dict(
+    p = prepared(
         {
             "graph": {"n": 150, "width": 1.0, "height": 1.0, "radius": 0.2},
             "protocol": {"kind": "nominal", "eta": 20.0},
@@ -103,7 +102,7 @@ def test_perturbed_nominal_stays_in_the_envelope() -> None:
             "run": {"duration": 30.0},
         }
     )
-    res = reference(scenario.prepare(sc, scenario.build_graph(sc.graph)))
+    res = reference(p)
     env = {c.name: c for c in checks.theorem_checks(res)}
     c = env["perturbed: steady |e| within weight envelope (segment 0)"]
     assert c.passed is True and 0 < c.measured < c.bound

@@ -21,12 +21,7 @@ from dbmc.simulate import reference
 from dbmc.trajectory import Trajectory
 from dbmc_cli.main import main
 from recorder.stream import LagStats
-
-
-def prepared(data: dict[str, Any]) -> scenario.Prepared:
-    sc = scenario.from_dict(data)
-    return scenario.prepare(sc, scenario.build_graph(sc.graph))
-
+from tests.helpers import prepared
 
 # -- the reference: the whole per-round series, from every recorded state ----
 
@@ -330,6 +325,7 @@ def peak_bytes(rounds: int) -> int:
     return peak
 
 
+@pytest.mark.slow
 def test_simulate_memory_does_not_grow_with_the_run() -> None:
     """Three times the rounds, the same peak (per-round arrays gave 56 B a
     round: 2.2 MB more here)."""
