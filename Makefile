@@ -9,7 +9,7 @@ OUT    ?= out
 # CI is set, and the install step switches its analytics off for good.
 export CI ?= true
 
-.PHONY: demo test lint bench docs install browser clean
+.PHONY: demo test quick lint bench docs install browser clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,8 +40,13 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 
-test: $(STAMP) lint browser
+test: $(STAMP) lint docs browser
 	$(BIN)/pytest -q
+
+# The fast loop while editing: the pure tests that start no process and take
+# no more than a second or two each (markers in pyproject.toml).
+quick: $(STAMP)
+	$(BIN)/pytest -q -m "not swarm and not slow"
 
 # Headless Chromium for the web-viewer test (tests/test_recorder.py): installed
 # with apt-get when it is missing and this runs as root on a Debian-like system;

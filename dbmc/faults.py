@@ -304,7 +304,7 @@ def parse_shorthand(text: str) -> dict[str, Any]:
     (restart), ``until=T`` and ``links=3-4,...`` (loss, weights). Node ids must
     not contain ``- , : | / =`` (use the TOML form for such ids).
     """
-    usage = "e.g. t=20:kill=17,42 or t=30:restart=17:state=uniform (see README, scheduled faults)"
+    usage = "e.g. t=20:kill=17,42 or t=30:restart=17:state=uniform (see docs/faults.md, scheduled faults)"
     parts = [p.strip() for p in text.split(":")]
     if len(parts) < 2 or not parts[0].startswith("t="):
         raise DbmcError(f"--fault {text!r} must start with t=TIME then a fault kind; {usage}")

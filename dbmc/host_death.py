@@ -45,8 +45,13 @@ def verdict(
     vanished tokens has to send its stats, and ``keep_going``
     (``--on-host-failure continue``).
 
+    Examples
+    --------
     >>> verdict(-9, False, None, True, 1.5, True)
     <Verdict.DIED: 'died'>
+
+    Examples
+    --------
     >>> verdict(None, False, 2.0, True, 1.5, False)
     <Verdict.VANISHED: 'vanished'>
     """
@@ -73,6 +78,8 @@ def death_faults(ids: Sequence[str], last: Mapping[int, int], d_max: int, dt: fl
     ``kill_round``, compiled against the node ids ``ids``; the kill first,
     as announced.
 
+    Examples
+    --------
     >>> fs = death_faults(["a", "b", "c", "d"], {2: 5, 3: 7}, 1, 0.1)
     >>> [(f.kind, f.round, f.nodes.tolist()) for f in fs]
     [('kill', 10, [2, 3]), ('crash', 6, [2]), ('crash', 8, [3])]
@@ -100,6 +107,8 @@ def held_states(
     holds), ``last[j]`` the last round seen from it (NaN after it). A round it
     did not publish (frozen) holds its state before.
 
+    Examples
+    --------
     >>> held_states([{3: 1.0, 5: 2.0}], [5], 4, 7).ravel().tolist()
     [1.0, 2.0, nan]
     """

@@ -35,8 +35,13 @@ def refusal(
     between the start and the last round; ``next_round``: the next round to
     assemble; ``rounds``: the run's last round.
 
+    Examples
+    --------
     >>> refusal("r", "h1", ["h0", "h1"], "lockstep", {"h1": 9}, (), None, True, 12, 100) is None
     True
+
+    Examples
+    --------
     >>> refusal("r", "h1", ["h0", "h1"], "lockstep", {}, (), None, True, 12, 100)
     'host h1 of run r is alive (the orchestrator has not declared it dead); only a dead host rejoins'
     """
@@ -72,8 +77,13 @@ def restart_round(held: Mapping[str, int], kill: int) -> int:
     host's round (``held``: live host -> the round it holds after) and after
     the kill of its agents, R = max(max held + 1, kill + 1).
 
+    Examples
+    --------
     >>> restart_round({"h0": 40, "h2": 41}, 30)
     42
+
+    Examples
+    --------
     >>> restart_round({}, 30)
     31
     """
@@ -96,6 +106,8 @@ def sources_at(
     """The source set in force at round r: ``initial``, then each change
     (round, sources) at or before r, in timeline order.
 
+    Examples
+    --------
     >>> sources_at(["a"], [(10, ["b"]), (20, ["c"])], 15)
     ('b',)
     """

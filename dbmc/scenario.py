@@ -3,7 +3,7 @@
 A scenario is data (TOML): graph, protocol, sources, initial states, link
 model, perturbation, timeline and run settings. ``from_dict`` validates it:
 unknown keys and out-of-range values are errors that name the key. Every key
-can be overridden as ``section.key=value`` (see ``override``). The README
+can be overridden as ``section.key=value`` (see ``override``). docs/scenarios.md
 documents every key; the dataclasses below are the one place they are
 declared. ``check_graph_size`` and ``check_run_size`` refuse a scenario too
 large for the machine (from the estimates of ``dbmc.sizes``); ``prepare``
@@ -342,7 +342,7 @@ def parse_toml(text: str, name: str) -> dict[str, Any]:
         raise DbmcError(f"{name}: not valid TOML ({exc})") from None
     if not data:
         raise DbmcError(
-            f"{name}: the scenario file sets no key; write its keys (see README \"Scenario files\"), "
+            f"{name}: the scenario file sets no key; write its keys (see docs/scenarios.md), "
             f"or give no file for the built-in scenario"
         )
     return data

@@ -85,7 +85,7 @@ def print_summary(s: dict[str, Any]) -> None:
 
 
 def write_npz(path: Path, p: Prepared, res: Result, s: dict[str, Any]) -> None:
-    """Arrays documented in the README ("The .npz file")."""
+    """Arrays documented in docs/npz.md."""
     seg_x = np.stack([seg.truth.x_star for seg in res.segments])
     with atomic_path(path, ".npz") as tmp, open(tmp, "wb") as f:
         np.savez_compressed(

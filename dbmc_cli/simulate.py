@@ -33,7 +33,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "scenario's",
     )
     o = p.add_argument_group("outputs")
-    o.add_argument("--out", type=Path, metavar="RUN.npz", help="write the arrays (see README)")
+    o.add_argument("--out", type=Path, metavar="RUN.npz", help="write the arrays (see docs/npz.md)")
     o.add_argument("--plot", type=Path, metavar="PNG", help="plot the error curves with the bound")
     o.add_argument("--json", action="store_true", help="print the summary as JSON instead")
     o.add_argument("--band", type=float, help="settle band for max |e| (default: the theorem's)")

@@ -1,6 +1,6 @@
 """The run followed for the summary: from the hosts' digests, or from every state.
 
-The rule (also in the README, "Digests"):
+The rule (also in docs/swarm.md, "Digests"):
 
 - ``DigestCollector``, the default: every host publishes, per burst of
   rounds, on ``host/<H>/digest``, per round the largest and smallest error of

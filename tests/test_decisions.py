@@ -161,3 +161,12 @@ def test_the_sources_in_force_and_the_restart_draw() -> None:
     assert rejoin.restart_state("uniform") == "uniform"
     assert rejoin.restart_state("overestimate") == "overestimate"
     assert rejoin.restart_state("given") == "overestimate"
+
+
+@pytest.mark.parametrize("module", [host_death, rejoin])
+def test_the_examples_in_the_docstrings_hold(module: object) -> None:
+    """The decisions' docstring examples (shown on the API page) are run."""
+    import doctest
+
+    failed, tried = doctest.testmod(module)
+    assert tried > 0 and failed == 0

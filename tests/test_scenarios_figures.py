@@ -112,7 +112,7 @@ def test_sweep_rejects_a_bad_key_before_running() -> None:
 
 @pytest.mark.swarm
 def test_sweep_names_each_failed_run_and_its_checks(tmp_path: Path) -> None:
-    # PT with h = 2 is exact at T̄ only with a small Δ (README, "Discretisation
+    # PT with h = 2 is exact at T̄ only with a small Δ (docs/scenarios.md, "Discretisation
     # and PT"): Δ = 0.05 on a 40-node graph misses it, Δ = 0.001 does not.
     sc = tmp_path / "pt.toml"
     sc.write_text(

@@ -50,7 +50,7 @@ def per_round(p: scenario.Prepared, res: Result) -> tuple[np.ndarray, np.ndarray
 
 def full_summary(p: scenario.Prepared, res: Result, band: float | None) -> dict[str, Any]:
     """The summary's figures and checks computed on the whole series, as the
-    definitions in docs/theory.md and the README say."""
+    definitions in docs/theory.md and docs/checks.md say."""
     max_e, min_e, far = per_round(p, res)
     np.testing.assert_array_equal(res.max_e, max_e)  # the reference sees what the run saw
     t = np.arange(res.rounds + 1) * res.dt
