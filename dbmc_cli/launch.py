@@ -15,7 +15,7 @@ from dbmc_io import files, scenario_args
 from orchestrator import program
 from orchestrator.swarm import Outcome
 from recorder.options import foxglove_address
-from recorder.stream import has_display
+from recorder.viewer import has_display
 from recorder.writer import WRITERS
 
 

@@ -85,7 +85,7 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
         metavar="SPEC",
         help="add a scheduled fault to the timeline (repeatable), e.g. t=20:kill=17,42, "
         "t=30:restart=17:state=uniform, t=10:cut=3-4, t=5:partition=1,2|9,10, t=40:heal_partition, "
-        "t=12:freeze=8, t=20:loss=0.5:until=30, t=25:weights=1.5:links=3-4 (docs/faults.md: scheduled faults)",
+        "t=12:freeze=8, t=20:loss=0.5:until=30, t=25:weights=1.5:links=3-4 (docs/faults.md)",
     )
     g.add_argument(
         "--set",

@@ -9,6 +9,7 @@ live to rerun (and to Foxglove with ``--foxglove``), and the tools on recordings
 - ``writer``: the two MCAP writers (foxglove-sdk's native one, the ``mcap`` package's)
 - ``live``: rounds assembled from states, errors against the truth in force
 - ``stream``: rerun sinks, blueprint, batched logging; ``LiveView`` ties them together
+- ``viewer``: the rerun viewer as a process (display, CLI, the web viewer on loopback)
 - ``info``, ``replay``, ``view``: ``dbmc info``, ``dbmc replay``, ``dbmc view``
   (recordings read with ``dbmc_io.reader``)
 - ``feed``: a run published on Zenoh like a swarm does (replay, tests, benchmark)

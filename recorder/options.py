@@ -11,7 +11,8 @@ from pathlib import Path
 import net
 from dbmc.errors import DbmcError
 from dbmc_io import files
-from recorder.stream import Sinks, has_display
+from recorder.stream import Sinks
+from recorder.viewer import has_display
 from recorder.writer import WRITERS
 
 #: Where ``--foxglove`` without a value serves: loopback, Foxglove's usual port.

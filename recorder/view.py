@@ -21,7 +21,7 @@ from typing import IO
 from dbmc.errors import DbmcError
 from dbmc_io import files
 from recorder import replay
-from recorder.stream import has_display, rerun_cli, ssh_hint, wait_port, web_viewer_cmd, web_viewer_url
+from recorder.viewer import has_display, rerun_cli, ssh_hint, wait_port, web_viewer_cmd, web_viewer_url
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

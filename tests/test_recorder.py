@@ -39,7 +39,7 @@ from dbmc_cli.main import main as cli_main
 from dbmc_io import reader
 from dbmc_io.layout import JsonDecoderFactory
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
-from recorder.stream import rerun_cli
+from recorder.viewer import rerun_cli
 from tests.helpers import ENV, dbmc, feed_scenario, prepared, wait_gone
 
 # --- fixtures: router, processes, the reference run --------------------------------------

@@ -16,7 +16,7 @@ import pytest
 from dbmc import summary
 from dbmc.simulate import reference
 from recorder.feed import reference_feed
-from recorder.stream import rerun_cli
+from recorder.viewer import rerun_cli
 from tests.helpers import ENV, dbmc, prepared, recorded_states
 
 pytestmark = pytest.mark.swarm
