@@ -16,8 +16,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "info",
         help="scenario, nodes, duration, messages per channel, losses, settle time, theorem checks",
         description="Summarise a recording (RUN.mcap): whether it was finished, message counts, "
-        "losses, and the errors and theorem checks of the recorded states. Exit status 1 when a "
-        "theorem check failed.",
+        "losses, and the errors and theorem checks of the recorded states; every chunk's CRC and the "
+        "summary's counts are checked on the way. Exit status 1 when the file is damaged or not "
+        "finished (each damage named with its byte offset and rounds) or a theorem check failed.",
     )
     p.add_argument("recording", type=Path, metavar="RUN.mcap")
     p.add_argument("--json", action="store_true", help="print everything as JSON")
@@ -25,7 +26,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "--verify",
         action="store_true",
         help="decode every state and check the run from them (default: from the summary and the "
-        "recorder's per-round errors when those are complete)",
+        "recorder's per-round errors when those are complete); exit status 1 also when the states "
+        "decoded are not the count the recorder wrote",
     )
     return p
 
@@ -36,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(s, indent=2))
     else:
         print_info(s)
-    return 1 if s.get("checks_failed") else 0
+    return 1 if s.get("checks_failed") or s["recording"]["damage"] else 0
 
 
 def print_info(s: dict[str, Any]) -> None:
@@ -44,6 +46,8 @@ def print_info(s: dict[str, Any]) -> None:
     st = s["states"]
     status = "finished" if r["finished"] else f"NOT FINISHED: {r['problem']}"
     print(f"  recording           {r['path']} (run {r['run']}, {status})")
+    for d in r["damage"]:
+        print(f"  DAMAGED             {d['what']}{_rounds(d['rounds'])}")
     if r["reason"]:
         print(f"  stopped by          {r['reason']}")
     print(
@@ -71,3 +75,10 @@ def print_info(s: dict[str, Any]) -> None:
         print("  no states recorded: no errors or checks")
         return
     report.print_summary(s)
+
+
+def _rounds(rounds: list[int | None] | tuple[int, int | None] | None) -> str:
+    if rounds is None:
+        return ""
+    lo, hi = rounds
+    return f"; states of rounds {lo} on lost" if hi is None else f"; states of rounds {lo}-{hi} affected"

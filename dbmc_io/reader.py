@@ -48,7 +48,7 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import MAGIC_SIZE, StreamReader, get_chunk_data_stream
+from mcap.stream_reader import MAGIC_SIZE, CRCValidationError, StreamReader, get_chunk_data_stream
 from tqdm import tqdm
 
 from dbmc.codec import MessageError
@@ -201,7 +201,8 @@ def _read(path: Path, f: Any) -> Recording:
     others: list[Other] = []
     gaps: list[dict[str, Any]] = []
     per_round = None
-    reader = StreamReader(f, record_size_limit=1 << 30)
+    # validate_crcs: a damaged chunk ends the pass as damage, not as a message that does not parse.
+    reader = StreamReader(f, record_size_limit=1 << 30, validate_crcs=True)
     try:
         for r in reader.records:
             if isinstance(r, Message):
@@ -251,7 +252,7 @@ def _read(path: Path, f: Any) -> Recording:
                 footer = True
             elif isinstance(r, Header):
                 library = r.library
-    except (McapError, struct.error, ZstdError, EOFError) as exc:
+    except (McapError, CRCValidationError, struct.error, ZstdError, EOFError) as exc:
         problem = f"the file ends early or is damaged ({type(exc).__name__}: {exc})"
     except (KeyError, ValueError, TypeError) as exc:
         raise _not_dbmc(path, f"a message does not follow the DBMC layout: {exc}") from None

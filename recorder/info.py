@@ -4,11 +4,16 @@ The run is rebuilt from the recording alone (``dbmc_io.rebuild``). Fast by
 default (``load``): a finished file's summary section and metadata give the
 counts and ``recorder/rounds`` the rounds (``rebuild.from_rounds``) where
 they are complete; otherwise, and with ``verify``, every state is decoded
-(``rebuild.trajectory``).
+(``rebuild.trajectory``). Either way the file's bytes are checked first
+(``dbmc_io.integrity``: every chunk's CRC, the framing, the summary's CRC
+and counts); what is wrong is listed under ``recording.damage``, each with
+its byte offset and the rounds it affects, and ``verify`` adds any
+disagreement between the states decoded and the recorder's own count.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
@@ -17,7 +22,7 @@ import numpy as np
 
 from dbmc import scenario, summary
 from dbmc.result import Result
-from dbmc_io import reader
+from dbmc_io import integrity, reader
 from dbmc_io.reader import Recording
 from dbmc_io.rebuild import from_rounds, prepared, trajectory
 
@@ -28,29 +33,38 @@ def load(path: Path, verify: bool = False, progress: bool = False) -> dict[str, 
     continuation files beside it: ``reader.read_set``) from every state;
     ``progress``: a progress bar on a long pass."""
     if reader.has_continuation(path):
-        return summarize(reader.read_set(path, progress=progress))
+        rec = reader.read_set(path, progress=progress)
+        # A replaced recorder's part ends where it was killed: expected, not damage.
+        parts = [Path(part) for part in rec.parts]
+        damage = [d for part in parts[:-1] for d in integrity.check(part) if d.kind != "end"]
+        return summarize(rec, damage=damage + integrity.check(parts[-1]))
+    damage = integrity.check(path)
     if not verify:
         rec = reader.read_summary(path)
         if rec is not None:
             p = prepared(rec)
             got = from_rounds(rec, p)
             if not isinstance(got, str):
-                return summarize(rec, p, got)
+                return summarize(rec, p, got, damage)
             print(f"info: {got}; decoding every state", file=sys.stderr)
     rec = reader.read(path, progress=progress)
-    return summarize(rec)
+    if verify and rec.counts is not None and rec.counts.get("states") not in (None, len(rec.round)):
+        why = f"the file holds {len(rec.round)} states, its recorder counted {rec.counts['states']} written"
+        damage.append(integrity.Damage(path.stat().st_size, "counts", why))
+    return summarize(rec, damage=damage)
 
 
 def summarize(
     rec: Recording,
     p: scenario.Prepared | None = None,
     run: tuple[Result | None, dict[str, int]] | None = None,
+    damage: list[integrity.Damage] | None = None,
 ) -> dict[str, Any]:
     """Everything ``dbmc info`` shows. The run's content is at the top level;
-    what belongs to this file (path, run id, wall times, stream lag) is under
-    ``recording``, so a replay's recording has the same top level. ``run``:
-    the Result and completeness when they come from elsewhere than the
-    states (``from_rounds``)."""
+    what belongs to this file (path, run id, wall times, stream lag, damage)
+    is under ``recording``, so a replay's recording has the same top level.
+    ``run``: the Result and completeness when they come from elsewhere than
+    the states (``from_rounds``); ``damage``: ``integrity.check``'s finding."""
     p = p or prepared(rec)
     res, completeness = run or trajectory(rec, p)
     counts = rec.counts or {}
@@ -106,5 +120,14 @@ def summarize(
         "rerun_lag_max_s": counts.get("rerun_lag_max_s"),
         "file_bytes": rec.path.stat().st_size,
         "bytes_per_state": rec.path.stat().st_size / states if states else None,
+        "damage": [_rounds_of_end(d, rec, p.rounds).to_obj() for d in damage or []],
     }
     return out
+
+
+def _rounds_of_end(d: integrity.Damage, rec: Recording, planned: int) -> integrity.Damage:
+    """An early end's rounds: those after the newest state read."""
+    if d.kind != "end":
+        return d
+    after = int(rec.round.max()) + 1 if rec.decoded and len(rec.round) else 0
+    return dataclasses.replace(d, rounds=(after, planned) if after <= planned else None)
