@@ -4,13 +4,16 @@ Each module in this package with a ``main()`` is one benchmark; they print
 their figures as ratios against a baseline measured in the same run. Those in
 ``ON_REQUEST`` run only when named (``python -m bench scale``: tens of minutes).
 Options (``--json``) go to the benchmarks whose ``main`` takes them:
-``python -m bench recorder --json``.
+``python -m bench recorder --json``. ``--smoke`` runs each benchmark at its
+smallest size (``bench._size``), in seconds: to check that it still runs
+and prints its figures, not to measure.
 """
 
 from __future__ import annotations
 
 import importlib
 import inspect
+import os
 import pkgutil
 import sys
 from pathlib import Path
@@ -22,6 +25,9 @@ ON_REQUEST = {"scale"}
 def main(argv: list[str]) -> int:
     here = Path(__file__).parent
     names = sorted(m.name for m in pkgutil.iter_modules([str(here)]) if not m.name.startswith("_"))
+    if "--smoke" in argv:
+        os.environ["BENCH_SMOKE"] = "1"  # read when each benchmark is imported, and by its children
+        argv = [a for a in argv if a != "--smoke"]
     flags = [a for a in argv if a.startswith("--")]
     chosen = [a for a in argv if not a.startswith("--")] or [n for n in names if n not in ON_REQUEST]
     unknown = [n for n in chosen if n not in names]

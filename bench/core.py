@@ -17,6 +17,7 @@ import time
 import networkx as nx
 import numpy as np
 
+from bench._size import size
 from dbmc import gains, graphs, truth
 from dbmc.simulate import Simulation
 from dbmc.topology import compile_graph
@@ -24,8 +25,13 @@ from dbmc.topology import compile_graph
 GRAPHS = {
     "paper 500-node RGG": dict(n=500, width=4.0, height=1.0, radius=0.25, seed=1),
     # Same radius, 400x the nodes and about 400x the area: mean degree ~12.
-    "200k-node RGG": dict(n=200_000, width=112.0, height=28.0, radius=0.25, seed=1, max_tries=40),
+    size("200k-node RGG", "2k-node RGG"): size(
+        dict(n=200_000, width=112.0, height=28.0, radius=0.25, seed=1, max_tries=40),
+        dict(n=2_000, width=11.2, height=2.8, radius=0.25, seed=1, max_tries=40),
+    ),
 }
+#: Steps timed per median, and medians per figure.
+REPS, ROUNDS = size(400, 5), size(5, 1)
 
 
 def peak_mb() -> float:
@@ -50,9 +56,9 @@ def measure(name: str, kw: dict) -> None:  # type: ignore[type-arg]
     values = topo.weight + 1.0
     starts = topo.indptr[:-1].astype(np.intp)
     out = np.empty(topo.n)
-    reps = 400 if topo.n < 10_000 else 20
+    reps = REPS if topo.n < 10_000 else 20
     floors, steps = [], []
-    for _ in range(5):  # interleaved, so both see the same machine load
+    for _ in range(ROUNDS):  # interleaved, so both see the same machine load
         floors.append(median_time(lambda: np.minimum.reduceat(values, starts, out=out), reps))
         steps.append(median_time(sim.step, reps))
     floor, step = statistics.median(floors), statistics.median(steps)

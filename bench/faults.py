@@ -29,12 +29,14 @@ import time
 import psutil
 
 import net
+from bench._size import size
 from dbmc import keys, wire
 
-REPEAT = 3
+REPEAT = size(3, 1)
 RUN = "benchfaults"
-#: The rejoin run: h1 is killed once this round is published (of 6,000).
-KILL_AT = 2000
+#: The rejoin run: h1 is killed once this round is published (of 6,000: the default 60 s).
+KILL_AT = size(2000, 150)
+REJOIN_DURATION = size(60.0, 4.0)
 
 
 def once() -> float:
@@ -84,7 +86,7 @@ def rejoin() -> dict[str, object]:
     with tempfile.TemporaryDirectory() as tmp:
         mcap = f"{tmp}/rejoin.mcap"
         cmd = [sys.executable, "-m", "dbmc_cli", "launch", "--procs", "2", "--restart-hosts",
-               "--record", mcap,
+               "--record", mcap, "--duration", str(REJOIN_DURATION),
                "--no-progress", "--json", "--listen", endpoint, "--run-id", RUN]
         quiet = subprocess.DEVNULL
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=quiet, start_new_session=True)

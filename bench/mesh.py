@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import statistics
 
+from bench._size import size
 from tests import netns
 
-REPEAT = 3
-FLAGS = ["--duration", "5", "--set", "links.delay=1", "--no-record"]  # 500 rounds of Δ = 0.01
+REPEAT = size(3, 1)
+FLAGS = ["--duration", size("5", "1"), "--set", "links.delay=1", "--no-record"]  # 500 rounds of Δ = 0.01
 ARRANGEMENTS = {"one router (A)": {"h0": "A", "h1": "A"}, "three routers (B-A-C)": netns.SPREAD}
 
 

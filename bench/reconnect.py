@@ -23,13 +23,17 @@ import time
 from pathlib import Path
 
 import net
+from bench._size import size
 from tests.helpers import ENV, router
 from tests.test_crashes import Rounds
 
-REPEAT = 3
+REPEAT = size(3, 1)
 #: Rounds between outages (the first after as many).
-EVERY = 300
-FLAGS = ["--duration", "15", "--clock", "lockstep", "--procs", "2", "--no-record", "--no-progress", "--json"]
+EVERY = size(300, 100)
+FLAGS = [
+    *("--duration", size("15", "4"), "--clock", "lockstep", "--procs", "2"),
+    *("--no-record", "--no-progress", "--json"),
+]
 
 
 def main() -> None:

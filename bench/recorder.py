@@ -41,6 +41,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 import net
+from bench._size import size
 from dbmc import keys, scenario
 from dbmc_io import reader
 from dbmc_io.layout import SCHEMAS
@@ -48,9 +49,9 @@ from recorder.feed import Feed, Publisher, publish_feed, reference_feed
 from recorder.mcaplog import CHUNK_SIZE
 from recorder.record import QUEUE, RCVBUF
 
-ROUNDS = 400  # 500 nodes x 401 rounds = 200,500 state messages
-REPEAT = 3
-SWARM_ROUNDS = 1000
+ROUNDS = size(400, 20)  # 500 nodes x 401 rounds = 200,500 state messages
+REPEAT = size(3, 1)
+SWARM_ROUNDS = size(1000, 50)
 ENV = {**os.environ, "CI": "true", "RERUN_ANALYTICS": "false"}
 
 

@@ -33,9 +33,10 @@ from typing import Any
 
 import numpy as np
 
+from bench._size import size
 from tests import netns
 
-SIZES = (500, 2000, 8000, 32000)
+SIZES = size((500, 2000, 8000, 32000), (100,))
 DT = 0.01
 
 

@@ -5,8 +5,10 @@
   (a ``state/*`` FifoChannel, zenoh-python's fastest receiver here): messages per second delivered;
 - swarm: ``dbmc launch --connect`` of the paper's 500-node PPT experiment in
   lockstep for 2,000 rounds: agent-rounds per second, state messages
-  delivered per second (to the hosts; the orchestrator follows the run from
-  the hosts' digests, whose rate is shown too),
+  delivered per second (to the hosts), and how the orchestrator followed the
+  run: from the hosts' digests (their rate shown), or, as with this
+  ``--no-record`` launch, from every state (``orchestrator.follow``: the
+  collector counts ``states``, not ``digests``),
   that rate over the ceiling, and each host's peak memory;
 - realtime: the largest swarm (RGG at the paper's density) that keeps 20
   ticks per sim second at speed 1 with fewer than 1% missed ticks.
@@ -31,14 +33,15 @@ from typing import Any
 import zenoh
 
 import net
+from bench._size import size
 from dbmc import wire
 
-CEILING_MESSAGES = 400_000
-REPEAT = 5
+CEILING_MESSAGES = size(400_000, 20_000)
+REPEAT = size(5, 1)
 CEILING_KEYS = 500
-SWARM_DURATION = 20.0  # 2,000 rounds of Δ = 0.01
-REALTIME_SIZES = (400, 800, 1600, 3200, 6400, 12800)
-REALTIME_DURATION = 5.0  # 100 ticks at Δ = 0.05
+SWARM_DURATION = size(20.0, 1.0)  # 2,000 rounds of Δ = 0.01
+REALTIME_SIZES = size((400, 800, 1600, 3200, 6400, 12800), (100,))
+REALTIME_DURATION = size(5.0, 1.0)  # 100 ticks at Δ = 0.05
 
 
 def child(role: str, endpoint: str, count: int) -> None:
@@ -125,7 +128,9 @@ def swarm(endpoint: str, run_id: str) -> dict[str, Any]:
     hosts, run_s = doc["hosts"], doc["run_s"]
     remote = sum(h["received_remote"] for h in hosts.values())
     local = sum(h["received"] for h in hosts.values()) - remote
-    digests = doc["collector"]["digests"]
+    # The collector counts what it followed: ``digests`` (one per host per
+    # burst) on the digest path, ``states`` when it took every state.
+    path = "digests" if "digests" in doc["collector"] else "states"
     return {
         "doc": doc,
         "run_s": run_s,
@@ -133,7 +138,8 @@ def swarm(endpoint: str, run_id: str) -> dict[str, Any]:
         "delivered": (local + remote) / run_s,
         "local": local / run_s,
         "remote": remote / run_s,
-        "digests": digests / run_s,
+        "path": path,
+        "followed": doc["collector"][path] / run_s,
         "sent": sum(h["sent"] for h in hosts.values()) / run_s,
     }
 
@@ -155,10 +161,11 @@ def main() -> None:
         )
         doc = mid["doc"]
         s, hosts = doc["summary"], doc["hosts"]
-        spans = ", ".join(f"{r['run_s']:.1f}" for r in runs)
+        spans = ", ".join(f"{r['run_s']:.1f} s from {r['path']}" for r in runs)
         print(
             f"  swarm: n={s['n']}, {s['rounds']} rounds, {len(hosts)} hosts (--procs default), lockstep "
-            f"{s['protocol']['kind']}; the median run of {REPEAT} ({spans} s from start to the last round)"
+            f"{s['protocol']['kind']}; the median run of {REPEAT} "
+            f"(start to last round, followed from: {spans})"
         )
         print(f"    agent-rounds/s          {mid['agent_rounds']:>12,.0f}   (target >= 30,000)")
         print(
@@ -167,7 +174,8 @@ def main() -> None:
         )
         print(f"      to the hosts, in-process   {mid['local']:>9,.0f}   (own agents, session-local)")
         print(f"      to the hosts, via router   {mid['remote']:>9,.0f}   (other hosts' agents, by key)")
-        print(f"    digests to the orchestrator/s {mid['digests']:>6,.0f}   (per host per burst; no state)")
+        why = "per host per burst; no state" if mid["path"] == "digests" else "every state, --no-record"
+        print(f"    {mid['path']} to the orchestrator/s {mid['followed']:>9,.0f}   (followed from {why})")
         print(f"    published states/s      {mid['sent']:>12,.0f}")
         print(
             f"    best against best: {best['delivered']:,.0f} / {raw_best:,.0f} = "
