@@ -265,7 +265,11 @@ def _number(key: str, v: Any) -> float:
 def _ids(key: str, v: Any) -> tuple[str, ...]:
     if not isinstance(v, list) or not v or any(isinstance(x, list | dict | bool) for x in v):
         raise DbmcError(f"scenario key {key} must be a non-empty list of node ids, e.g. [\"17\", \"42\"]")
-    return tuple(str(x) for x in v)
+    ids = tuple(str(x) for x in v)
+    twice = sorted({s for s in ids if ids.count(s) > 1})
+    if twice:
+        raise DbmcError(f"scenario key {key} lists node {twice[0]} twice; give each node once")
+    return ids
 
 
 def _links(key: str, v: Any) -> tuple[tuple[str, str], ...]:
@@ -486,6 +490,8 @@ def compile_schedule(
             raise DbmcError(f"{where}: that link is not cut at t = {spec.t:g}; cut it first")
         if spec.kind == "heal_partition" and not parted:
             raise DbmcError(f"{where}: there is no partition to heal at t = {spec.t:g}")
+        if spec.kind == "restart" and ns - dead:
+            raise DbmcError(f"{where}: node {topo.ids[min(ns - dead)]} is not killed; kill it first")
         if spec.kind == "restart" and isinstance(spec.state, tuple):
             given = {n for n, _ in spec.state}
             missing = [s for s in spec.nodes if s not in given]

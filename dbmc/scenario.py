@@ -277,6 +277,14 @@ def _validate(sc: Scenario) -> None:
             f"have no step; lower run.dt or raise run.duration"
         )
     _positive("run.record_budget_mb", r.record_budget_mb)
+    for where, seed in (
+        ("seed", sc.seed),
+        ("graph.seed", g.seed),
+        ("perturbation.seed", sc.perturbation.seed),
+    ):
+        # The draws take 64 bits of a seed (counter_rng): a larger one would share a smaller one's draws.
+        if not 0 <= seed < 2**64:
+            raise DbmcError(f"scenario key {where} = {seed} must be a whole number from 0 to 2**64 - 1")
     if r.procs < 0:
         raise DbmcError(f"scenario key run.procs = {r.procs} must be >= 0 (0 = one per core)")
     if not RUN_ID.match(r.run_id):
@@ -342,7 +350,7 @@ def parse_toml(text: str, name: str) -> dict[str, Any]:
         raise DbmcError(f"{name}: not valid TOML ({exc})") from None
     if not data:
         raise DbmcError(
-            f"{name}: the scenario file sets no key; write its keys (see README \"Scenario files\"), "
+            f'{name}: the scenario file sets no key; write its keys (see README "Scenario files"), '
             f"or give no file for the built-in scenario"
         )
     return data

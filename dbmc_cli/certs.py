@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from dbmc.errors import DbmcError
 from net import certs
 
 
@@ -36,6 +37,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     hosts = [h.strip() for h in args.hosts.split(",") if h.strip()]
+    if not hosts:
+        raise DbmcError(f"--hosts {args.hosts!r} names no host; give host ids such as h0,h1")
     names = tuple(n.strip() for n in args.san.split(",") if n.strip())
     written = certs.write_all(args.dir, hosts, args.force, names)
     print(f"dbmc certs: {len(written)} files (0600) in {args.dir}: CA, {', '.join([*certs.ROLES, *hosts])}")

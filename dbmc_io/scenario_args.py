@@ -184,6 +184,11 @@ def prepare_checked(
     limit = files.machine_memory()
     scenario.check_graph_size(sc, limit)
     g = graph_of(sc, base)
+    if swarm and sc.run.procs > g.number_of_nodes():
+        raise DbmcError(
+            f"--procs {sc.run.procs} (run.procs) is more hosts than the graph's {g.number_of_nodes()} "
+            f"agents; give at most --procs {g.number_of_nodes()}"
+        )
     if run:
         procs = procs_of(sc) if swarm else None
         scenario.check_run_size(sc, g.number_of_nodes(), g.number_of_edges(), limit, procs)

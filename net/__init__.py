@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import socket
 import time
@@ -244,6 +245,20 @@ def _window(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
     if not value >= 0:
         raise argparse.ArgumentTypeError(f"{text!r}: give 0 or more seconds")
+    return value
+
+
+def seconds(text: str) -> float:
+    """A timeout option (``--config-timeout``, ``--startup-timeout``, ...):
+    a finite number of seconds > 0; anything else is refused by argparse in
+    one line (exit 2). A timeout of 0 or less would fail at once, naming a
+    wait that never took place."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a number of seconds > 0")
     return value
 
 

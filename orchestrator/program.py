@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--speed", type=float, help="realtime: sim seconds per wall second (run.speed)")
     s.add_argument(
         "--startup-timeout",
-        type=float,
+        type=net.seconds,
         default=60.0,
         metavar="S",
         help="wait this long for the recorder and for every agent's token (default 60)",

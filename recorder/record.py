@@ -120,7 +120,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t = p.add_argument_group("timing")
     t.add_argument(
         "--config-timeout",
-        type=float,
+        type=net.seconds,
         default=15.0,
         metavar="S",
         help="wait this long for the router and the run's config (default 15)",

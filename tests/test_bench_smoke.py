@@ -27,7 +27,12 @@ FIGURES: dict[str, list[str]] = {
         r"theorem checks: \d+ passed",
         r"largest realtime swarm with < 1% missed ticks: \S+ agents",
     ],
-    "recorder": [r"floor_mcap_msgs +[\d,.]+", r"recorder_msgs +[\d,.]+", r"recording_tax +-?[\d,.]+", r"info_s"],
+    "recorder": [
+        r"floor_mcap_msgs +[\d,.]+",
+        r"recorder_msgs +[\d,.]+",
+        r"recording_tax +-?[\d,.]+",
+        r"info_s",
+    ],
     "faults": [r"host death -> event/kill: median [\d.]+ s", r"rejoin: done, 500 nodes", r"published \d+"],
     "reconnect": [r"resumed [\d.]+ s \(median", r"published [\d,]+ of [\d,]+ planned"],
     "mesh": [rf"({NETNS}|one router \(A\) +[\d,]+ agent-rounds/s)"],
