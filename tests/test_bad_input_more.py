@@ -1,0 +1,127 @@
+"""More bad input (issue 22, "rough edges"): each refused in one line with
+exit status 2, no traceback, nothing started and no file left behind.
+
+Run in process (``dbmc_cli.main.main``), as ``tests/test_bad_input.py``
+does: an uncaught exception would fail the test with its traceback. An
+option argparse refuses prints the usage first and the error last; the
+others print the error line alone."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from dbmc_cli.main import main
+
+LINE30 = ["--set", "graph.kind=line", "--set", "graph.n=30"]
+
+
+@pytest.fixture
+def in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """Run in an empty folder without a display, so anything written shows up there."""
+    for var in ("DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(var, raising=False)
+    old = Path.cwd()
+    os.chdir(tmp_path)
+    try:
+        yield tmp_path
+    finally:
+        os.chdir(old)
+
+
+def refused(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    """Run ``dbmc argv``: exit 2 and one error line naming the command, which is returned."""
+    capsys.readouterr()
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse: the usage, then the error
+        code = exc.code  # type: ignore[assignment]
+        err = capsys.readouterr().err
+        assert code == 2, err
+        last = err.strip().splitlines()[-1]
+        assert last.startswith(f"dbmc {argv[0]}: error: argument "), err
+        return last
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"dbmc {argv[0]}: error: "), err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--seed", "-5"], "scenario key seed = -5 must be a whole number from 0 to 2**64 - 1"),
+        (["--set", "seed=-5"], "scenario key seed = -5 must be"),
+        (["--graph-seed", "-5"], "scenario key graph.seed = -5 must be"),
+        (["--set", "perturbation.seed=-1"], "scenario key perturbation.seed = -1 must be"),
+        (["--seed", "1" * 23], f"scenario key seed = {'1' * 23} must be"),
+        (["--set", "graph.seed=18446744073709551616"], "graph.seed = 18446744073709551616 must be"),
+    ],
+)
+def test_a_seed_outside_64_bits_is_refused(
+    in_tmp: Path, capsys: pytest.CaptureFixture[str], args: list[str], says: str
+) -> None:
+    assert says in refused(capsys, "simulate", *args, "--duration", "1")
+    assert list(in_tmp.iterdir()) == []
+
+
+def test_the_largest_seed_is_taken(in_tmp: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["simulate", "--seed", str(2**64 - 1), "--duration", "0.2", *LINE30]) in (0, 1)
+
+
+@pytest.mark.parametrize(
+    ("fault", "says"),
+    [
+        ("t=1:restart=3", "fault t=1:restart=3:state=last: node 3 is not killed; kill it first"),
+        ("t=1:kill=3,3", "lists node 3 twice; give each node once"),
+        ("t=1:freeze=4,5,4", "lists node 4 twice"),
+    ],
+)
+def test_a_fault_on_the_wrong_nodes_is_refused(
+    in_tmp: Path, capsys: pytest.CaptureFixture[str], fault: str, says: str
+) -> None:
+    assert says in refused(capsys, "simulate", "--fault", fault, "--duration", "2", *LINE30)
+
+
+def test_a_restart_after_its_kill_is_taken(in_tmp: Path) -> None:
+    argv = ["simulate", "--fault", "t=0.5:kill=3", "--fault", "t=1:restart=3", "--duration", "2"]
+    assert main([*argv, *LINE30]) in (0, 1)
+
+
+def test_more_hosts_than_agents_is_refused(in_tmp: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    line = refused(capsys, "launch", "--procs", "40", *LINE30, "--no-record", "--duration", "0.1")
+    assert "--procs 40 (run.procs) is more hosts than the graph's 30 agents; give at most --procs 30" in line
+    assert list(in_tmp.iterdir()) == []
+
+
+def test_certs_for_no_host_is_refused(in_tmp: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for hosts in ("", " , "):
+        assert "names no host" in refused(capsys, "certs", str(in_tmp / "c"), "--hosts", hosts)
+    assert not (in_tmp / "c").exists()
+
+
+def test_an_empty_host_id_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    assert "a host id is empty" in refused(capsys, "agent", "--host", "", "--run", "x")
+
+
+@pytest.mark.parametrize("value", ["-1", "0", "nan", "inf", "soon"])
+@pytest.mark.parametrize(
+    ("command", "option"),
+    [
+        ("agent", "--config-timeout"),
+        ("agent", "--start-timeout"),
+        ("record", "--config-timeout"),
+        ("launch", "--startup-timeout"),
+    ],
+)
+def test_a_timeout_of_no_positive_seconds_is_refused(
+    in_tmp: Path, capsys: pytest.CaptureFixture[str], command: str, option: str, value: str
+) -> None:
+    extra = ["--host", "h0"] if command == "agent" else ["--duration", "0.1"] if command == "launch" else []
+    line = refused(capsys, command, *extra, option, value)
+    assert f"argument {option}: " in line and ("give a number of seconds > 0" in line or "not a number" in line)
+    assert list(in_tmp.iterdir()) == []  # --startup-timeout 0 used to leave a recording behind
