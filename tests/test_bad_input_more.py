@@ -123,5 +123,7 @@ def test_a_timeout_of_no_positive_seconds_is_refused(
 ) -> None:
     extra = ["--host", "h0"] if command == "agent" else ["--duration", "0.1"] if command == "launch" else []
     line = refused(capsys, command, *extra, option, value)
-    assert f"argument {option}: " in line and ("give a number of seconds > 0" in line or "not a number" in line)
+    assert f"argument {option}: " in line and (
+        "give a number of seconds > 0" in line or "not a number" in line
+    )
     assert list(in_tmp.iterdir()) == []  # --startup-timeout 0 used to leave a recording behind
