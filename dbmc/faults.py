@@ -490,8 +490,6 @@ def compile_schedule(
             raise DbmcError(f"{where}: that link is not cut at t = {spec.t:g}; cut it first")
         if spec.kind == "heal_partition" and not parted:
             raise DbmcError(f"{where}: there is no partition to heal at t = {spec.t:g}")
-        if spec.kind == "restart" and ns - dead:
-            raise DbmcError(f"{where}: node {topo.ids[min(ns - dead)]} is not killed; kill it first")
         if spec.kind == "restart" and isinstance(spec.state, tuple):
             given = {n for n, _ in spec.state}
             missing = [s for s in spec.nodes if s not in given]
@@ -500,6 +498,8 @@ def compile_schedule(
                     f"{where}: state must give a value for exactly the restarted nodes "
                     f"({', '.join(spec.nodes)})"
                 )
+        if spec.kind == "restart" and ns - dead:
+            raise DbmcError(f"{where}: node {topo.ids[min(ns - dead)]} is not killed; kill it first")
         if spec.kind == "kill":
             dead |= ns
             frozen -= ns

@@ -35,19 +35,20 @@ def load(path: Path, verify: bool = False, progress: bool = False) -> dict[str, 
     if reader.has_continuation(path):
         rec = reader.read_set(path, progress=progress)
         # A replaced recorder's part ends where it was killed: expected, not damage.
-        parts = [Path(part) for part in rec.parts]
+        parts = [Path(part) for part in rec.parts] or [path]
         damage = [d for part in parts[:-1] for d in integrity.check(part) if d.kind != "end"]
         return summarize(rec, damage=damage + integrity.check(parts[-1]))
-    damage = integrity.check(path)
     if not verify:
-        rec = reader.read_summary(path)
+        rec = reader.read_summary(path)  # first: it refuses what is not a recording
         if rec is not None:
+            damage = integrity.check(path)
             p = prepared(rec)
             got = from_rounds(rec, p)
             if not isinstance(got, str):
                 return summarize(rec, p, got, damage)
             print(f"info: {got}; decoding every state", file=sys.stderr)
     rec = reader.read(path, progress=progress)
+    damage = integrity.check(path)
     if verify and rec.counts is not None and rec.counts.get("states") not in (None, len(rec.round)):
         why = f"the file holds {len(rec.round)} states, its recorder counted {rec.counts['states']} written"
         damage.append(integrity.Damage(path.stat().st_size, "counts", why))
