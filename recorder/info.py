@@ -7,8 +7,9 @@ they are complete; otherwise, and with ``verify``, every state is decoded
 (``rebuild.trajectory``). Either way the file's bytes are checked first
 (``dbmc_io.integrity``: every chunk's CRC, the framing, the summary's CRC
 and counts); what is wrong is listed under ``recording.damage``, each with
-its byte offset and the rounds it affects, and ``verify`` adds any
-disagreement between the states decoded and the recorder's own count.
+its byte offset and the rounds it affects, with any disagreement between
+the states in the file (counted by its summary, or decoded) and the number
+its recorder wrote.
 """
 
 from __future__ import annotations
@@ -41,18 +42,24 @@ def load(path: Path, verify: bool = False, progress: bool = False) -> dict[str, 
     if not verify:
         rec = reader.read_summary(path)  # first: it refuses what is not a recording
         if rec is not None:
-            damage = integrity.check(path)
+            damage = integrity.check(path) + _against_recorder(rec, int(rec.channels.get("state/*", 0)))
             p = prepared(rec)
             got = from_rounds(rec, p)
             if not isinstance(got, str):
                 return summarize(rec, p, got, damage)
             print(f"info: {got}; decoding every state", file=sys.stderr)
     rec = reader.read(path, progress=progress)
-    damage = integrity.check(path)
-    if verify and rec.counts is not None and rec.counts.get("states") not in (None, len(rec.round)):
-        why = f"the file holds {len(rec.round)} states, its recorder counted {rec.counts['states']} written"
-        damage.append(integrity.Damage(path.stat().st_size, "counts", why))
-    return summarize(rec, damage=damage)
+    return summarize(rec, damage=integrity.check(path) + _against_recorder(rec, len(rec.round)))
+
+
+def _against_recorder(rec: Recording, states: int) -> list[integrity.Damage]:
+    """A finished file's states (``states``: counted by its summary, or
+    decoded) against the count its recorder wrote (``dbmc.counts``)."""
+    said = (rec.counts or {}).get("states")
+    if not rec.finished or not isinstance(said, int) or said == states:
+        return []
+    why = f"the file holds {states} states, its recorder counted {said} written"
+    return [integrity.Damage(rec.path.stat().st_size, "counts", why)]
 
 
 def summarize(

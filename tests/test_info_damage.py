@@ -28,8 +28,9 @@ from recorder.stream import LiveView
 RUN = "dmg"
 
 
-def record(path: Path, writer: str = "mcap") -> Path:
-    """A finished recording of a 20-node run of 300 rounds (5 chunks)."""
+def record(path: Path, writer: str = "mcap", claim: int = 0) -> Path:
+    """A finished recording of a 20-node run of 300 rounds (5 chunks);
+    ``claim``: states its recorder says it wrote beyond those it did."""
     sc = scenario.from_dict(
         {
             "name": "damage-test",
@@ -49,7 +50,8 @@ def record(path: Path, writer: str = "mcap") -> Path:
             rec.on_sample(keys.state(RUN, feed.describe.ids[i]), payload, 1000 + k, k / 100)
     rec.tick(1e9, everything=True)
     log.message(rec.rounds_key, 2, rec.per_round.message())
-    log.finish(rec.counts("done"))
+    counts = rec.counts("done")
+    log.finish({**counts, "states": counts["states"] + claim})
     return path
 
 
@@ -182,3 +184,13 @@ def test_a_summary_whose_counts_disagree_with_the_chunks_is_named(tmp_path: Path
     found = integrity.check(path)
     assert found and all(d.kind == "counts" for d in found)
     assert f"byte {chunk_offsets(whole)[0]} is not in the summary's chunk index" in found[0].what
+
+
+@pytest.mark.parametrize("verify", [False, True])
+def test_fewer_states_than_the_recorder_wrote_is_a_mismatch(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], verify: bool
+) -> None:
+    path = record(tmp_path / "claims.mcap", claim=3)
+    assert integrity.check(path) == []  # the bytes are whole: only the counts disagree
+    code, out = info_of(path, capsys, *(["--verify"] if verify else []))
+    assert code == 1 and "the file holds 6020 states, its recorder counted 6023 written" in out
