@@ -265,7 +265,11 @@ def _number(key: str, v: Any) -> float:
 def _ids(key: str, v: Any) -> tuple[str, ...]:
     if not isinstance(v, list) or not v or any(isinstance(x, list | dict | bool) for x in v):
         raise DbmcError(f"scenario key {key} must be a non-empty list of node ids, e.g. [\"17\", \"42\"]")
-    return tuple(str(x) for x in v)
+    ids = tuple(str(x) for x in v)
+    twice = sorted({s for s in ids if ids.count(s) > 1})
+    if twice:
+        raise DbmcError(f"scenario key {key} lists node {twice[0]} twice; give each node once")
+    return ids
 
 
 def _links(key: str, v: Any) -> tuple[tuple[str, str], ...]:
@@ -494,6 +498,8 @@ def compile_schedule(
                     f"{where}: state must give a value for exactly the restarted nodes "
                     f"({', '.join(spec.nodes)})"
                 )
+        if spec.kind == "restart" and ns - dead:
+            raise DbmcError(f"{where}: node {topo.ids[min(ns - dead)]} is not killed; kill it first")
         if spec.kind == "kill":
             dead |= ns
             frozen -= ns

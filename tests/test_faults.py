@@ -298,7 +298,7 @@ def test_bad_fault_entries_name_the_key(timeline: list[dict[str, Any]], says: st
 
 def test_overestimate_restart_without_a_path_is_an_error() -> None:
     with pytest.raises(DbmcError, match="no path to a live source"):
-        run([{"t": 1.0, "kill": ["2"]}, {"t": 2.0, "restart": ["4"], "state": "overestimate"}])
+        run([{"t": 1.0, "kill": ["2", "4"]}, {"t": 2.0, "restart": ["4"], "state": "overestimate"}])
 
 
 def test_scenario_round_trips_its_fault_entries() -> None:

@@ -415,9 +415,9 @@ def test_sigkill_leaves_a_file_readable_to_its_last_chunk(
                 assert d["x"] == feed.x[d["round"], d["index"]]
                 read += 1
     assert read > 1000
-    r = dbmc("info", str(out))
-    assert r.returncode == 0, r.stderr
-    assert "NOT FINISHED" in r.stdout and "Traceback" not in r.stderr
+    r = dbmc("info", str(out))  # not finished: its end is missing, so exit 1, with what it holds
+    assert r.returncode == 1, r.stderr
+    assert "NOT FINISHED" in r.stdout and "DAMAGED" in r.stdout and "Traceback" not in r.stderr
     s = json.loads(dbmc("info", str(out), "--json").stdout)
     assert not s["recording"]["finished"] and s["states"]["recorded"] == read
 
@@ -454,7 +454,7 @@ def test_bad_files_get_a_clear_error(
     # Truncated in the middle: read up to the damage, reported as not finished.
     (tmp_path / "half.mcap").write_bytes(whole[: len(whole) // 2])
     r = dbmc("info", str(tmp_path / "half.mcap"), "--json")
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 1, r.stderr
     s = json.loads(r.stdout)
     assert not s["recording"]["finished"] and "ends early" in s["recording"]["problem"]
     assert 0 < s["states"]["recorded"] < recorded["feed"].x.size
