@@ -24,6 +24,7 @@ from typing import Any
 import networkx as nx
 import numpy as np
 import psutil
+import pytest
 import zenoh
 from hypothesis import strategies as st
 from mcap.reader import make_reader
@@ -34,6 +35,7 @@ from dbmc.result import Result
 from dbmc.scenario import Prepared
 from dbmc.simulate import reference
 from dbmc_cli.main import build_parser
+from dbmc_cli.main import main as cli_main
 from dbmc_io import scenario_args
 from dbmc_io.layout import JsonDecoderFactory
 from net import security
@@ -348,3 +350,23 @@ def recorded_states(path: Path, n: int, rounds: int) -> np.ndarray:
                 assert np.isnan(x[d["round"], d["index"]]), "duplicate state"
                 x[d["round"], d["index"]] = d["x"]
     return x
+
+
+def refused(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    """Run ``dbmc argv`` in process: exit 2 and one error line naming the command,
+    which is returned (an option argparse refuses: its usage first, the error last)."""
+    capsys.readouterr()
+    try:
+        code = cli_main(list(argv))
+    except SystemExit as exc:  # argparse: the usage, then the error
+        code = exc.code  # type: ignore[assignment]
+        err = capsys.readouterr().err
+        assert code == 2, err
+        last = err.strip().splitlines()[-1]
+        assert last.startswith(f"dbmc {argv[0]}: error: argument "), err
+        return last
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"dbmc {argv[0]}: error: "), err
+    return lines[0]

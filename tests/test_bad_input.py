@@ -11,39 +11,14 @@ import json
 import os
 import stat
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from dbmc_cli.main import main
+from tests.helpers import refused
 
 EDGES = "1 2 1\n2 3 1\n3 4 2\n"
-
-
-@pytest.fixture
-def in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    """Run in an empty folder, so a default output (out/...) would show up
-    there, without a display (so the rerun default is an .rrd file)."""
-    for var in ("DISPLAY", "WAYLAND_DISPLAY"):
-        monkeypatch.delenv(var, raising=False)
-    old = Path.cwd()
-    os.chdir(tmp_path)
-    try:
-        yield tmp_path
-    finally:
-        os.chdir(old)
-
-
-def refused(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
-    """Run ``dbmc argv``; it must exit 2 with one line on stderr, which is returned."""
-    capsys.readouterr()
-    assert main(list(argv)) == 2
-    captured = capsys.readouterr()
-    lines = [ln for ln in captured.err.splitlines() if ln.strip()]
-    assert len(lines) == 1, captured.err
-    assert lines[0].startswith(f"dbmc {argv[0]}: error: "), lines[0]
-    return lines[0]
 
 
 def files_in(folder: Path) -> set[str]:
@@ -276,7 +251,7 @@ def test_existing_outputs_need_force_and_files_follow_the_umask(
 def test_launch_refuses_to_replace_the_default_recording(
     in_tmp: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Issue 13: a second launch silently replaced out/demo.mcap and .rrd."""
+    """A second launch must not silently replace out/demo.mcap and .rrd."""
     (in_tmp / "out").mkdir()
     (in_tmp / "out" / "demo.mcap").write_text("an earlier run")
     line = refused(capsys, "launch", "--no-progress")

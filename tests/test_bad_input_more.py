@@ -1,4 +1,4 @@
-"""More bad input (issue 22, "rough edges"): each refused in one line with
+"""More bad input, the rough edges: each refused in one line with
 exit status 2, no traceback, nothing started and no file left behind.
 
 Run in process (``dbmc_cli.main.main``), as ``tests/test_bad_input.py``
@@ -8,47 +8,14 @@ others print the error line alone."""
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from dbmc_cli.main import main
+from tests.helpers import refused
 
 LINE30 = ["--set", "graph.kind=line", "--set", "graph.n=30"]
-
-
-@pytest.fixture
-def in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
-    """Run in an empty folder without a display, so anything written shows up there."""
-    for var in ("DISPLAY", "WAYLAND_DISPLAY"):
-        monkeypatch.delenv(var, raising=False)
-    old = Path.cwd()
-    os.chdir(tmp_path)
-    try:
-        yield tmp_path
-    finally:
-        os.chdir(old)
-
-
-def refused(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
-    """Run ``dbmc argv``: exit 2 and one error line naming the command, which is returned."""
-    capsys.readouterr()
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:  # argparse: the usage, then the error
-        code = exc.code  # type: ignore[assignment]
-        err = capsys.readouterr().err
-        assert code == 2, err
-        last = err.strip().splitlines()[-1]
-        assert last.startswith(f"dbmc {argv[0]}: error: argument "), err
-        return last
-    err = capsys.readouterr().err
-    assert code == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith(f"dbmc {argv[0]}: error: "), err
-    return lines[0]
 
 
 @pytest.mark.parametrize(

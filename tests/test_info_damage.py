@@ -1,4 +1,4 @@
-"""``dbmc info`` finds a damaged recording by default (issue 22, item 3):
+"""``dbmc info`` finds a damaged recording by default:
 flipped bytes in a chunk, random bytes written into the middle, a file cut
 short and a zeroed summary are each named with their byte offset and the
 rounds they affect, and exit 1; ``--verify`` exits 1 on the same files.
