@@ -867,8 +867,7 @@ def rejoin_restart(
     Returns the restart and the state it was drawn with."""
     ids = tuple(topo.ids[i] for i in nodes.tolist())
     f = Fault(FaultSpec(k * dt, "restart", ids, state=state), k, nodes, np.zeros(0, dtype=np.int64))
-    faults = tuple(sorted([*schedule.faults, f], key=lambda g: g.round))
-    fs = FaultState(FaultSchedule(faults, schedule.draw), topo)
+    fs = FaultState(schedule.with_faults([f]), topo)
     for j in range(k + 1):
         fs.apply(j)
     x_star = live_truth(topo, sources, fs).x_star

@@ -58,9 +58,9 @@ from dbmc.codec import (
     Wire,
     join,
 )
+from dbmc.timeline import CLOCKS
 
 FORMAT = 1
-CLOCKS = ("lockstep", "realtime")
 #: At most this many rounds in one digest (a host publishes one per burst).
 MAX_DIGEST_ROUNDS = 4096
 

@@ -27,14 +27,13 @@ from dbmc.errors import DbmcError
 from dbmc.links import LinkOverride, Links, build_links
 from dbmc.perturb import KINDS as PERTURBATION_KINDS
 from dbmc.perturb import PerturbationSpec
-from dbmc.timeline import TimelineEvent, event_round, n_rounds
+from dbmc.timeline import CLOCKS, TimelineEvent, event_round, n_rounds
 from dbmc.topology import Topology, compile_graph
 from dbmc.truth import Truth
 
 GRAPH_KINDS = ("rgg", "line", "grid", "file")
 PROTOCOLS = ("nominal", "ppt", "pt")
 INITIAL_KINDS = ("overestimate", "uniform", "given")
-CLOCKS = ("lockstep", "realtime")
 RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 

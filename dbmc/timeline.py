@@ -11,6 +11,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+#: The clocks a run's time may follow: ``lockstep`` (round k waits for the
+#: states it needs) or ``realtime`` (every host ticks on its own).
+CLOCKS = ("lockstep", "realtime")
+
 
 def event_round(t: float, dt: float) -> int:
     """The round at which an event at sim time t takes effect: the first

@@ -319,7 +319,7 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
     run_to("h2", 55)  # ahead of the crash rounds, under the old truth
     assert col.next == 32
     c = min(last.values()) + 1
-    traj.add_faults(died.faults)  # as the orchestrator's _host_died
+    traj.add_faults(died.faults)  # as the orchestrator's HostDeaths.died
     col.rewind(1, c)
     for h in ("h0", "h2"):
         dg, g = diggers[h], groups[int(h[1:])]
