@@ -42,7 +42,8 @@ class Digests:
         orchestrator's new truth after a host's death, and the queryable
         that answers lost digests again."""
         h = self.host_id
-        self.pub = session.declare_publisher(keys.host(run, h, "digest"), **net.RELIABLE)
+        # Stamped: the orchestrator takes a host's digests only from the session that holds its slice.
+        self.pub = net.Stamped(session.declare_publisher(keys.host(run, h, "digest"), **net.RELIABLE))
         held: list[Any] = [self.pub]
         if self.cfg.digests:
             held.append(

@@ -147,7 +147,9 @@ class Host:
         held: list[Any] = list(pubs)
         self.puts = [(int(i), pubs[i].put) for i in self.agents.publish_order()]
         held += self.inbox.subscribe(s, run, self.cfg)
-        self.stats_pub = s.declare_publisher(keys.host(run, self.host_id, "stats"), **net.RELIABLE)
+        # Stamped: the orchestrator takes a host's stats only from the session that holds its slice.
+        stats_key = keys.host(run, self.host_id, "stats")
+        self.stats_pub = net.Stamped(s.declare_publisher(stats_key, **net.RELIABLE))
         held.append(self.stats_pub)
         held += self.digests.declare(s, run, self.inbox)
         held.append(self.holds.declare(s))
@@ -331,7 +333,9 @@ def fetch_config(
     session: zenoh.Session, run: str, host_id: str, timeout: float
 ) -> tuple[HostSlice, str | None]:
     """This host's slice from the orchestrator's queryable, retried until
-    ``timeout``, and the orchestrator's session id (who replied)."""
+    ``timeout``, and the orchestrator's session id (who replied). The query
+    is stamped: the orchestrator takes this host's digests and stats from
+    the session that asked for its slice only."""
     return net.fetch_from(
         session,
         keys.config_selector(run, host_id),
@@ -339,6 +343,7 @@ def fetch_config(
         timeout,
         f"host {host_id}: no config",
         "is dbmc launch running?",
+        net.own_stamp(session, keys.host(run, host_id, "stats")),
     )
 
 

@@ -22,6 +22,7 @@ def fetch_rejoin(session: zenoh.Session, run: str, host_id: str, timeout: float)
     kill not yet in effect) is asked again until ``timeout``; any other is a
     ``DbmcError`` with the orchestrator's reason."""
     deadline = time.monotonic() + timeout
+    stamp = net.own_stamp(session, keys.host(run, host_id, "stats"))  # this session holds the slice now
     while True:
         try:
             return net.fetch_from(
@@ -31,6 +32,7 @@ def fetch_rejoin(session: zenoh.Session, run: str, host_id: str, timeout: float)
                 max(0.1, deadline - time.monotonic()),
                 f"host {host_id}: no answer to its rejoin",
                 "is dbmc launch running this run?",
+                stamp,
             )
         except DbmcError as exc:
             if not str(exc).endswith(REJOIN_LATER) or time.monotonic() > deadline:

@@ -15,8 +15,9 @@
 - ``add_connect_arguments``: ``--connect`` (and ``--listen``), one default.
 - ``fetch``: a query retried until a reply parses (the run description, a
   host's slice); ``fetch_from`` also says which session replied.
-- ``Stamped`` / ``sent_by``: control messages stamped with their sender's id,
-  and the check that a sample came from the orchestrator.
+- ``Stamped`` / ``sent_by`` / ``own_stamp``: control messages (and a host's
+  slice query, digests and stats) stamped with their sender's id, and the
+  check that a sample came from the session it must come from.
 - ``token_present``: whether a liveliness token is up.
 - ``net.batch``: taking many state messages at once.
 """
@@ -346,16 +347,33 @@ class Stamped:
         self.pub.undeclare()
 
 
+def sender(sample: zenoh.Sample | zenoh.Query) -> str | None:
+    """The session id ``sample`` (or a query) is stamped with, if any (the sender's claim)."""
+    info = sample.source_info
+    return None if info is None else str(info.source_id.zid)
+
+
 def sent_by(sample: zenoh.Sample | zenoh.Query, zid: str | None) -> bool:
     """Whether ``sample`` (or a query) is stamped (``Stamped``, ``stamp``) by session ``zid``."""
-    info = sample.source_info
-    return zid is not None and info is not None and str(info.source_id.zid) == zid
+    return zid is not None and sender(sample) == zid
 
 
 def stamp(pub: Stamped) -> zenoh.SourceInfo:
     """Source info for a query of the session that declared ``pub`` (see ``sent_by``)."""
     pub.sn += 1
     return zenoh.SourceInfo(pub.pub.id, pub.sn)
+
+
+def own_stamp(session: zenoh.Session, key: str) -> zenoh.SourceInfo:
+    """Source info naming ``session`` for a query it makes before it has a
+    publisher of its own (a host asking for its slice: the orchestrator
+    learns from it which session holds the slice). ``key``: one the session
+    may publish on (the access control of a secure run)."""
+    pub = session.declare_publisher(key)
+    try:
+        return zenoh.SourceInfo(pub.id, 0)
+    finally:
+        pub.undeclare()
 
 
 def fetch(
@@ -386,13 +404,15 @@ def fetch_from(
     timeout: float,
     what: str,
     hint: str,
+    stamp: zenoh.SourceInfo | None = None,
 ) -> tuple[T, str | None]:
     """``fetch``, and the id of the session that replied (as Zenoh reports it,
-    not as the replier claims): the orchestrator's, for ``sent_by``."""
+    not as the replier claims): the orchestrator's, for ``sent_by``.
+    ``stamp``: the query's source info (``own_stamp``)."""
     deadline = time.monotonic() + timeout
     problem = ""
     while (left := deadline - time.monotonic()) > 0:
-        for reply in session.get(selector, timeout=max(0.1, left)):
+        for reply in session.get(selector, timeout=max(0.1, left), source_info=stamp):
             if reply.ok is None:
                 if time.monotonic() < deadline:
                     raise DbmcError(f"{selector}: refused: {reply.err.payload.to_string()}")

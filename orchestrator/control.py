@@ -50,7 +50,8 @@ BURST = 4096
 REALTIME_LEAD_S = 0.5
 
 #: What the callbacks heard: (kind, name, payload), kind one of up, down
-#: (an agent's token, name its node id), stats (name its host), recorder
+#: (an agent's token, name its node id), stats and foreign_stats (name its
+#: host; foreign: not from the session that holds its slice), recorder
 #: (name up or down), rejoin (a query waits in ``rejoin_queries``).
 Item = tuple[str, str, bytes]
 
@@ -185,13 +186,15 @@ class ControlPlane:
         self.ctrl.put(("recorder", "up" if sample.kind == zenoh.SampleKind.PUT else "down", b""))
 
     def _on_stats(self, sample: zenoh.Sample) -> None:
-        self.ctrl.put(("stats", keys.host_of_stats_key(str(sample.key_expr)), sample.payload.to_bytes()))
+        kind = "stats" if self.roster.from_holder(sample) else "foreign_stats"
+        self.ctrl.put((kind, keys.host_of_stats_key(str(sample.key_expr)), sample.payload.to_bytes()))
 
     def _on_config(self, query: zenoh.Query) -> None:
         host = query.parameters.get("host")
         if host is None:
             query.reply(query.key_expr, self.describe)
         elif host in self.slices:
+            self.roster.hold(host, query)
             with self.claim_lock:  # a host named on its command line is no longer free
                 if host in self.unclaimed:
                     self.unclaimed.remove(host)
@@ -243,7 +246,8 @@ class ControlPlane:
 
     def burst(self) -> list[Any]:
         """Up to BURST messages of the feed, as they came."""
-        return batch.drain(self.feed, BURST)
+        got = batch.drain(self.feed, BURST)
+        return self.roster.screen_digests(got) if self.follow.by_digest else got
 
     def publisher(self, key: str) -> net.Stamped:
         """A stamped, reliable publisher on ``key``, declared when first asked for."""

@@ -8,7 +8,8 @@ the rounds from the first crash round again, and the dead host's rounds its
 digests did not cover are digested here from the recorder's states
 (``fill``). A rejoin changes the truth from its restart round on, the same
 way. A digest missing while its host is alive (lost with a router) is asked
-for again (``refetch``).
+for again (``refetch``), and the answer taken only from the session that
+holds the host's slice (``Roster.holder``), as the feed's digests are.
 """
 
 from __future__ import annotations
@@ -204,10 +205,15 @@ class DigestFollow:
             if h in self.truth_sent:  # lost with a router, its digests stay superseded: again
                 pub, data = self.truth_sent[h]
                 pub.put(data)
-            replies = [r.ok for r in self.session.get(keys.digests_selector(self.run, h, first, to),
-                                                      timeout=REFETCH_S) if r.ok is not None]
-            self.refetched += len(replies)
-            got += replies
+            roster = self.control.roster
+            replies = [r for r in self.session.get(keys.digests_selector(self.run, h, first, to),
+                                                   timeout=REFETCH_S) if r.ok is not None]
+            # Replies carry no stamp: who answered, as Zenoh reports it, must hold h's slice.
+            ours = [r.ok for r in replies if r.replier_id is not None
+                    and str(r.replier_id.zid) == roster.holder.get(h)]
+            roster.foreign_digest += len(replies) - len(ours)
+            self.refetched += len(ours)
+            got += ours
         return got
 
     def counts(self) -> dict[str, int]:

@@ -5,7 +5,8 @@ gone longer than the grace without its stats (the stats and the tokens travel
 separately); ``dbmc.host_death.verdict`` decides. With ``--on-host-failure
 continue`` a dead host is handed to ``on_death`` (its agents become faults),
 else the run fails naming it. What every host published is counted here too
-(``published``).
+(``published``), from the stats of the session that holds the host's slice
+only (``holder``; its digests too: ``screen_digests``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,10 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import zenoh
 
+import net
+from dbmc import keys
 from dbmc.codec import MessageError
 from dbmc.host_death import Verdict, verdict
 from dbmc.messages import HostStats
@@ -40,6 +44,11 @@ class Roster:
         self.lost: dict[str, float] = {}  # host -> when its first token vanished
         self.stats: dict[str, dict[str, Any]] = {}
         self.malformed_stats = 0
+        # host -> the session that holds its slice (it asked for it, or rejoined): the one
+        # whose digests and stats count; the others' are dropped and counted.
+        self.holder: dict[str, str] = {}
+        self.foreign_digest = 0
+        self.foreign_stats = 0
         self.failures: dict[str, dict[str, Any]] = {}  # dead host -> what was done about it
         self.died_at: dict[str, float] = {}  # host -> when it was seen dead (monotonic)
         self.dead_published: dict[str, int] = {}  # rejoined host -> states of its dead incarnations
@@ -71,11 +80,46 @@ class Roster:
         if host is not None and counted:
             self.lost.setdefault(host, time.monotonic())
 
-    def take_stats(self, host: str, data: bytes) -> None:
+    def hold(self, host: str, query: zenoh.Query, rejoin: bool = False) -> None:
+        """The session that stamped ``query`` asked for host's slice: the
+        first to ask holds it (a host retries from its own session), a
+        rejoin's new process from then on."""
+        who = net.sender(query)
+        if who is not None and host in self.hosts and (rejoin or host not in self.holder):
+            self.holder[host] = who
+
+    def from_holder(self, sample: zenoh.Sample) -> bool:
+        """Whether ``sample`` on ``host/<H>/...`` is stamped by the session that holds H's slice."""
+        return net.sent_by(sample, self.holder.get(keys.host_of_stats_key(str(sample.key_expr))))
+
+    def screen_digests(self, samples: list[zenoh.Sample]) -> list[zenoh.Sample]:
+        """The digests the hosts' holders sent; the others are counted."""
+        ours = [x for x in samples if self.from_holder(x)]
+        self.foreign_digest += len(samples) - len(ours)
+        return ours
+
+    def dropped(self) -> dict[str, int]:
+        """What was dropped of the hosts' reports, by reason (those that happened)."""
+        counts = {
+            "malformed_stats": self.malformed_stats,
+            "foreign_stats": self.foreign_stats,
+            "foreign_digest": self.foreign_digest,
+        }
+        return {k: n for k, n in counts.items() if n}
+
+    def take_stats(self, host: str, data: bytes, ours: bool) -> None:
+        """Host stats; ``ours``: from the session that holds its slice
+        (``from_holder``). Those that do not parse are malformed, the others
+        not ours foreign: both counted, neither kept."""
         try:
-            self.stats[host] = HostStats.decode(data).to_obj()
+            stats = HostStats.decode(data).to_obj()
         except MessageError:
             self.malformed_stats += 1
+            return
+        if ours:
+            self.stats[host] = stats
+        else:
+            self.foreign_stats += 1
 
     def router_back(self, now: float) -> None:
         """The router is back: the agents whose tokens went with it have the

@@ -104,6 +104,7 @@ class RejoinProtocol:
         # On the digest path its digests' truth: the rows with its restart
         # (the live hosts get theirs when it is announced, ``Follow.after_rejoin``).
         piece = self.control.rejoin_slice(schedule.with_faults([fault]), hp.agents)
+        roster.hold(h, query, rejoin=True)
         query.reply(query.key_expr, Rejoin(r, piece).encode())
         self.rejoining[h] = {"fault": fault, "held": list(held), "state": state, "asked": time.monotonic()}
 

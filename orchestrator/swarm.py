@@ -244,9 +244,8 @@ class Swarm:
         return result, reason, error
 
     def _dropped(self) -> dict[str, int]:
-        """What the collector dropped by reason, and host stats that did not parse."""
-        bad = self.roster.malformed_stats
-        return dict(self.collector.dropped) | ({"malformed_stats": bad} if bad else {})
+        """What the collector dropped by reason, and the hosts' reports dropped (``Roster.dropped``)."""
+        return dict(self.collector.dropped) | self.roster.dropped()
 
     # -- the run's steps ----------------------------------------------------------
     def _start_hosts(self) -> None:
@@ -329,8 +328,8 @@ class Swarm:
                 self.roster.up(name)
             elif kind == "down":
                 self.roster.down(name, not self.opts.connect or net.router_connected(self.control.session))
-            elif kind == "stats":
-                self.roster.take_stats(name, data)
+            elif kind in ("stats", "foreign_stats"):
+                self.roster.take_stats(name, data, kind == "stats")
             elif kind == "recorder":
                 self.recorder.token(name == "up")
             elif kind == "rejoin":
