@@ -2,8 +2,9 @@
 
 Serves the run config on ``ctrl/config`` (a host's slice for ``?host=H``,
 the public description without parameters), free slices on ``ctrl/claim``
-(external hosts started with ``--host auto``; each slice answered once) and
-the truth on ``truth``; holds a liveliness token on ``ctrl/orchestrator``
+(external hosts started with ``--host auto``; each slice answered once),
+the truth on ``truth`` and the round it has followed the run to on
+``ctrl/round`` (a replacement recorder's start); holds a liveliness token on ``ctrl/orchestrator``
 (agent hosts stop when it vanishes); publishes ``ctrl/start``, ``ctrl/stop``,
 the events and the hosts' digest truths. The Zenoh callbacks only enqueue:
 the run's thread takes what they heard from ``items`` (and the rejoin
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import queue
 import threading
 import time
@@ -129,6 +131,7 @@ class ControlPlane:
             s.declare_queryable(keys.ctrl(run, "claim"), self._on_claim),
             s.declare_queryable(keys.ctrl(run, "rejoin"), self._on_rejoin),
             s.declare_queryable(keys.truth(run), self._on_truth),
+            s.declare_queryable(keys.ctrl(run, "round"), self._on_round),
             self.pub_truth,
             self.pub_start,
             self.pub_stop,
@@ -221,6 +224,11 @@ class ControlPlane:
     def _on_truth(self, query: zenoh.Query) -> None:
         for msg in self.truth_bytes:
             query.reply(query.key_expr, msg)
+
+    def _on_round(self, query: zenoh.Query) -> None:
+        # A replacement recorder anchors its far-ahead window here: the round
+        # the orchestrator has followed the run to, not the newest state seen.
+        query.reply(query.key_expr, json.dumps({"round": self.follow.collector.next}).encode())
 
     # -- on the run's thread ----------------------------------------------------
     def items(self, timeout: float) -> Iterator[Item]:

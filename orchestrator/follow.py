@@ -68,7 +68,8 @@ class Follow(Protocol):
         ...
 
     def states_seen(self) -> int | None:
-        """States the orchestrator took in (None: it takes none)."""
+        """States published so far as the orchestrator knows: those it took
+        in, or those the hosts' digests covered (None: unknown)."""
         ...
 
     def refetch(self, now: float, progressed: float, skip: Collection[str]) -> list[Any]:

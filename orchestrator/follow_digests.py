@@ -185,7 +185,8 @@ class DigestFollow:
         return self.digests.host_next[h] * len(self.hosts[h])
 
     def states_seen(self) -> int | None:
-        return None
+        """What the hosts' digests covered so far, host by host (``unreported``)."""
+        return sum(self.unreported(h) for h in self.hosts)
 
     def refetch(self, now: float, progressed: float, skip: Collection[str]) -> list[Any]:
         """A host whose next digest is missing before others that came, or

@@ -173,7 +173,7 @@ class RecorderWatch:
         name = f"the recorder ({self.opts.record})" if self.opts.record else "the external recorder"
         text = f"{name} {how} during the run, at round {self.follow.collector.next}"
         recorded = self.recorded()
-        seen = self.follow.states_seen()  # followed from digests: states not seen here
+        seen = self.follow.states_seen()
         if recorded is not None and seen is not None:
             text += f"; {max(0, seen - recorded)} of the {seen} states published so far are not in the file"
         return text

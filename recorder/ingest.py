@@ -27,7 +27,9 @@ HEAD = 256
 REJECT_CAP = 1000
 #: A state more than this many rounds ahead of the newest round seen from any
 #: node cannot be a genuine one: in lockstep a node runs at most (hops × (delay
-#: + 1)) rounds ahead of another, in realtime all tick on one clock.
+#: + 1)) rounds ahead of another, in realtime all tick on one clock. A
+#: replacement recorder starts the window at the round the orchestrator has
+#: followed the run to (``ctrl/round``), not at round -1.
 AHEAD = 1024
 #: For this long after the recorder's link to the router came back (the
 #: orchestrator's token seen gone and back: the router cut off a recorder that
@@ -55,7 +57,11 @@ class Recorder:
         log: McapLog,
         live: LiveView,
         orchestrator: str | None = None,
+        since: int = -1,
     ) -> None:
+        """``since``: the round the run is at as the orchestrator says (a
+        replacement recorder's, ``ctrl/round``): the far-ahead window starts
+        there, not at round -1."""
         self.run, self.describe, self.log, self.live = run, describe, log, live
         # The orchestrator's session id: ctrl/* stamped by any other is refused
         # (``net.sent_by``); None (a recording fed by hand) accepts any.
@@ -75,7 +81,7 @@ class Recorder:
         self.rejected_key = keys.recorder(run, "rejected")
         self.max_payload = max_payload(self.n)
         self.last = np.full(self.n, -1, dtype=np.int64)  # newest round accepted per node
-        self.newest = -1  # newest round accepted from any node
+        self.newest = since  # newest round accepted from any node (at first: the run's, ``since``)
         self.relinked_at: float | None = None  # when the link came back (``RESYNC_S``), set by the watch
         self.states = 0
         self.malformed = 0  # rejected messages, of every reason

@@ -80,6 +80,33 @@ def query_json(session: zenoh.Session, key: str, timeout: float) -> list[Any]:
     return out
 
 
+def fetch_round(session: zenoh.Session, run: str, orchestrator: str | None, timeout: float) -> int:
+    """The round the orchestrator has followed the run to (``ctrl/round``),
+    from the orchestrator's session only: a replacement recorder's far-ahead
+    window starts there (a forged answer could move it)."""
+    since, who = net.fetch_from(
+        session,
+        keys.ctrl(run, "round"),
+        _round_of,
+        timeout,
+        f"no round from the orchestrator of run {run!r}",
+        "is the run still live?",
+    )
+    if orchestrator is not None and who != orchestrator:
+        raise DbmcError(f"{keys.ctrl(run, 'round')}: answered by {who}, not the run's orchestrator")
+    return since
+
+
+def _round_of(payload: bytes) -> int:
+    try:
+        k = json.loads(payload)["round"]
+    except (ValueError, KeyError, TypeError):
+        raise DbmcError("not {round: K}") from None
+    if not isinstance(k, int) or isinstance(k, bool) or k < 0:
+        raise DbmcError(f"round {k!r} is not a round")
+    return k
+
+
 def fetch_config(session: zenoh.Session, run: str, timeout: float) -> tuple[RunDescription, str | None]:
     """The run's description and the orchestrator's session id (who replied)."""
     return net.fetch_from(
@@ -139,6 +166,9 @@ def _record(
 ) -> int:
     sub = session.declare_subscriber(keys.everything(run), zenoh.handlers.FifoChannel(QUEUE))
     describe, orchestrator = fetch_config(session, run, args.config_timeout)
+    # A replacement (a continuation) joins a run well under way: its far-ahead
+    # window starts where the orchestrator says the run is.
+    since = fetch_round(session, run, orchestrator, args.config_timeout) - 1 if args.part else -1
     watch = RecorderWatch(session, args.router_window)
     orch = session.liveliness().declare_subscriber(
         keys.ctrl(run, "orchestrator"), watch.on_token, history=True
@@ -155,7 +185,8 @@ def _record(
     log.message(keys.ctrl(run, "config"), now_ns, describe.to_obj())
     log.message(keys.recorder(run, "topology"), now_ns, graph_mod.to_message(describe))
     stream = RerunStream(sinks, run, describe) if sinks is not None else None
-    rec = Recorder(run, describe, log, LiveView(describe, stream, args.period, args.max_wait), orchestrator)
+    live = LiveView(describe, stream, args.period, args.max_wait)
+    rec = Recorder(run, describe, log, live, orchestrator, since)
     watch.recorder = rec
     ok = False
     token = None
