@@ -3,7 +3,8 @@
     python -m recorder --connect tcp/127.0.0.1:7447 --run demo --out out/demo.mcap
 
 1. Open a Zenoh client session on the router, subscribe to ``dbmc/<run>/**``.
-2. Query the run's config (``ctrl/config``) and its truth (``truth``); open
+2. Query the run's config (``ctrl/config``), a continuation (``--part N``)
+   the round the run is at (``ctrl/round``), and its truth (``truth``); open
    the MCAP writer (``--writer``) and, with ``--foxglove``, a Foxglove
    WebSocket server on the same channels; write the config, the truth and
    the graph rebuilt from the scenario.
