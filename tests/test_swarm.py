@@ -273,8 +273,10 @@ def test_malformed_and_foreign_messages_are_dropped_and_counted(
     for reason in ("malformed", "non_finite", "index_mismatch", "out_of_sequence"):
         assert dropped(doc, reason) >= 1, reason
     c = doc["collector"]["dropped"]
-    assert c["malformed"] >= 1 and c["host_mismatch"] >= 1 and c["unknown_host"] >= 1
-    assert c["out_of_sequence"] >= 1
+    # Every digest from a session that holds no host's slice (ours: a
+    # malformed one, another host's, an unknown host's) is foreign, unparsed.
+    assert c["foreign_digest"] >= 4
+    assert not {"malformed", "host_mismatch", "unknown_host", "out_of_sequence"} & set(c)
 
 
 def test_malformed_ctrl_start_and_stop_are_dropped_and_counted(
