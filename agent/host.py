@@ -13,7 +13,7 @@
    restart of every agent here at round R with its state, and R (and the
    run's t0 under the realtime clock); enter round R at once
    (``AgentSet.begin_at``).
-2. One put per agent on ``state/<node>`` (a declared publisher, or past
+2. One put per agent on ``state/<host>/<node>`` (a declared publisher, or past
    ``net.DECLARED_MAX`` agents a prepared key: ``net.state_puts``); one
    subscriber per neighbour on another host, on that
    neighbour's key (its own agents' states go straight into their ring as
@@ -151,7 +151,7 @@ class Host:
     def declare(self) -> list[Any]:
         """Publishers, subscribers and tokens; returns what must stay alive."""
         s, run = self.session, self.run
-        puts, held = net.state_puts(s, [keys.state(run, nid) for nid in self.cfg.ids])
+        puts, held = net.state_puts(s, [keys.state(run, self.host_id, nid) for nid in self.cfg.ids])
         self.puts = [(int(i), puts[i]) for i in self.agents.publish_order()]
         held += self.inbox.subscribe(s, run, self.cfg)
         # Stamped: the orchestrator takes a host's stats only from the session that holds its slice.

@@ -88,7 +88,8 @@ class Inbox:
         for c, sender in enumerate(cfg.senders):
             if sender not in own:
                 on = direct(self.on_remote(c))
-                held.append(session.declare_subscriber(keys.state(run, sender), on, allowed_origin=remote))
+                key = keys.state(run, cfg.sender_hosts[c], sender)
+                held.append(session.declare_subscriber(key, on, allowed_origin=remote))
         for key, code, foreign in (
             (keys.ctrl(run, "start"), Code.START, Code.FOREIGN_START),
             (keys.ctrl(run, "stop"), Code.STOP, Code.FOREIGN_STOP),

@@ -5,8 +5,9 @@ Each size is the paper's PPT experiment at the paper's density (an RGG of
 4 km × 1 km per 500 nodes, edges within 0.25 km), lockstep, link delay 1,
 across the three-namespace line of ``tests.netns``: the orchestrator, the
 recorder and router A in A, agent host h0 in B on router B, h1 in C on router
-C. Each size runs twice on the same mesh (after a discarded warm-up run):
-recorded, then with ``--no-record``, ``R`` rounds each (default
+C. Each size runs three times on the same mesh (after a discarded warm-up
+run): recorded, then with ``--no-record``, then ``--no-record`` through one
+router (both hosts in A), ``R`` rounds each (default
 ``rounds_for``); past ``dbmc_io.layout.MAX_STATE_CHANNELS`` nodes (more than
 one MCAP file holds) the recorded run has one recorder per router
 (``--recorders per-router``: h0's region on B, h1's on C). Per size:
@@ -17,7 +18,9 @@ one MCAP file holds) the recorded run has one recorder per router
   run; ``prep_s``: before it, the scenario prepared (graph, truth);
 - ``round_s``: wall per round of the recorded run (``run_s`` / rounds),
   ``agent_rounds_per_s`` = n / ``round_s``; ``tax``: the recorded run's
-  round against the unrecorded one's, minus 1;
+  round against the unrecorded one's, minus 1; ``vs_one_router``: the
+  unrecorded run's round against a third run's, the same (unrecorded)
+  with both hosts in A on router A: what the line of routers costs;
 - bytes per state on each link, each way (``A>B`` ...: the veth counters of
   the recorded run, TCP/IP and start-up included, over the states published);
 - ``peak_mb_host``: the larger host's peak RSS (its stats);
@@ -101,8 +104,15 @@ class Peaks:
                     self.mb[role] = max(self.mb[role], int(line.split()[1]) / 1024)
 
 
-def one(m: netns.Mesh, n: int, rounds: int, record: Path | None, run_id: str) -> dict[str, Any]:
-    """One run of ``rounds`` rounds at size n (recorded to ``record``, or not), and its figures."""
+#: Both hosts in namespace A, on router A: the same run through one router.
+ONE_ROUTER = {"h0": "A", "h1": "A"}
+
+
+def one(
+    m: netns.Mesh, n: int, rounds: int, record: Path | None, run_id: str, hosts: dict[str, str] = netns.SPREAD
+) -> dict[str, Any]:
+    """One run of ``rounds`` rounds at size n (recorded to ``record``, or not;
+    the hosts in ``hosts``' namespaces), and its figures."""
     flags = [
         *("--set", f"graph.n={n}", "--set", f"graph.width={4.0 * n / 500}", "--set", "graph.max_tries=1000"),
         *("--set", "links.delay=1", "--dt", str(DT), "--duration", str(rounds * DT)),
@@ -121,7 +131,7 @@ def one(m: netns.Mesh, n: int, rounds: int, record: Path | None, run_id: str) ->
     before = {link: m.tx_bytes(*link) for link in LINKS}
     t0 = time.monotonic()
     with Peaks(run_id) as peaks:
-        doc = m.swarm(run_id, netns.SPREAD, *flags, timeout=3600)
+        doc = m.swarm(run_id, hosts, *flags, timeout=3600)
     elapsed = time.monotonic() - t0
     sent = sum(h["sent"] for h in doc["hosts"].values())
     print(
@@ -148,7 +158,9 @@ def measure(m: netns.Mesh, n: int, rounds: int, tmp: Path) -> dict[str, Any]:
     for part in tmp.glob(f"{n}*.mcap"):
         part.unlink()
     bare = one(m, n, rounds, None, f"scale{n}b")
+    single = one(m, n, rounds, None, f"scale{n}o", ONE_ROUTER)
     round_s = rec["run_s"] / rec["rounds"]
+    bare_s = bare["run_s"] / bare["rounds"]
     return {
         "n": n,
         "edges": rec["edges"],
@@ -156,7 +168,8 @@ def measure(m: netns.Mesh, n: int, rounds: int, tmp: Path) -> dict[str, Any]:
         "startup_s": rec["startup_s"],
         "round_s": round_s,
         "agent_rounds_per_s": n / round_s,
-        "tax": round_s / (bare["run_s"] / bare["rounds"]) - 1,
+        "tax": round_s / bare_s - 1,
+        "vs_one_router": bare_s / (single["run_s"] / single["rounds"]),
         **{f"B/state {k}": v for k, v in rec["links"].items()},
         "peak_mb_host": rec["peak_mb_host"],
         "peak_mb_recorder": rec["peak_mb_recorder"],
@@ -172,6 +185,7 @@ HEAD = (
     ("round_s", "{:.3f}"),
     ("agent_rounds_per_s", "{:,.0f}"),
     ("tax", "{:+.0%}"),
+    ("vs_one_router", "{:.2f}x"),
     *((f"B/state {a}>{b}", "{:.0f}") for a, b in LINKS),
     ("peak_mb_host", "{:,.0f}"),
     ("peak_mb_recorder", "{:,.0f}"),
@@ -213,7 +227,8 @@ def main(*argv: str) -> None:
             print(json.dumps({"rows": [], "skipped": reason}))
         return
     say("  across the B-A-C router line, 2 hosts; startup_s: session open to ctrl/start; round_s: recorded;")
-    say("  tax: recorded vs --no-record round; B/state: veth bytes per state published, each way")
+    say("  tax: recorded vs --no-record round; vs_one_router: the --no-record round against the same run")
+    say("  with both hosts on router A; B/state: veth bytes per state published, each way")
     say("  | " + " | ".join(h for h, _ in HEAD) + " |")
     say("  |" + "---|" * len(HEAD))
     rows: list[dict[str, Any]] = []

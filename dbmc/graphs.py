@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 
 from dbmc.errors import DbmcError
 
-#: Node ids become Zenoh key chunks (``dbmc/<run>/state/<node>``).
+#: Node ids become Zenoh key chunks (``dbmc/<run>/state/<host>/<node>``).
 NODE_ID_PATTERN = re.compile(r"^[A-Za-z0-9_.\-:@+=]+$")
 
 

@@ -1,6 +1,8 @@
 """Zenoh key expressions of a run, defined once (docs/keys.md).
 
-    dbmc/<run>/state/<node>        an agent's state (``dbmc.wire``)
+    dbmc/<run>/state/<host>/<node> an agent's state (``dbmc.wire``), under its host's id: a
+                                   region's recorder and a host's access control take
+                                   ``state/<host>/*``, one key expression per host
     dbmc/<run>/ctrl/config         orchestrator's queryable: the run description,
                                    ?host=H that host's slice, ?recorder: asked by the recorder
     dbmc/<run>/ctrl/claim          orchestrator's queryable: a free host slice for
@@ -23,8 +25,6 @@
     dbmc/<run>/truth               ground truth of a source set (with the round it applies from)
     dbmc/<run>/recorder/alive      liveliness token of the run's recorder
     dbmc/<run>/recorder/alive/<r>  liveliness token of region r's recorder (one per router)
-    dbmc/<run>/ctrl/hosts          orchestrator's queryable: each host's node indices (a
-                                   regional recorder's states to record)
     dbmc/<run>/recorder/<what>     what the recorder adds to a recording (topology, errors, rejected, gap)
     dbmc/<run>/recorder/heard      recorder's queryable: per agent its last round, count and
                                    recent states, ?agents=I,J,..&from=K
@@ -35,6 +35,8 @@ Distinct run ids share no key, so swarms on one router never see each other.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 ROOT = "dbmc"
 
@@ -47,12 +49,25 @@ def everything(run: str) -> str:
     return f"{ROOT}/{run}/**"
 
 
-def state(run: str, node: str) -> str:
-    return f"{ROOT}/{run}/state/{node}"
+def state(run: str, host_id: str, node: str) -> str:
+    """Node ``node``'s state key; ``host_id`` is its host's (the run
+    description's ``host_of``)."""
+    return f"{ROOT}/{run}/state/{host_id}/{node}"
 
 
 def states(run: str) -> str:
-    return f"{ROOT}/{run}/state/*"
+    """Every state key of the run."""
+    return f"{ROOT}/{run}/state/*/*"
+
+
+def host_states(run: str, host_id: str) -> str:
+    """The state keys of one host's agents."""
+    return f"{ROOT}/{run}/state/{host_id}/*"
+
+
+def state_keys(run: str, hosts: Sequence[str], nodes: Sequence[str]) -> list[str]:
+    """``state`` of each node of ``nodes``, ``hosts`` its host's id."""
+    return [f"{ROOT}/{run}/state/{h}/{node}" for h, node in zip(hosts, nodes, strict=True)]
 
 
 def state_prefix(run: str) -> str:

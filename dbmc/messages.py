@@ -118,11 +118,26 @@ class RunDescription(Message, what="run description", head={"format": FORMAT}):
     sources: Annotated[tuple[str, ...], _IDS]
     timeline: Annotated[tuple[TimelineEntry, ...], List(Nested(TimelineEntry))]
     scenario: Annotated[dict[str, Any], Json(obj=True)] = field(default_factory=dict)
+    #: The swarm's hosts, and each node's host (an index into ``hosts``): a
+    #: state's key names it (``dbmc.keys.state``). Both empty: every node on
+    #: ``h0`` (a description from before states were keyed by host).
+    hosts: Annotated[tuple[str, ...], _IDS, OMIT] = ()
+    host: Annotated[tuple[int, ...], Ints(0, MAX_ITEMS), OMIT] = ()
+
+    def host_of(self) -> tuple[str, ...]:
+        """Each node's host id, in the order of ``ids``."""
+        if not self.host:
+            return (self.hosts[0] if self.hosts else "h0",) * len(self.ids)
+        return tuple(self.hosts[h] for h in self.host)
 
     def check(self, path: str) -> None:
         n = len(self.ids)
         if len(set(self.ids)) != n:
             raise MessageError(join(path, "ids"), "node ids repeat")
+        if not all(h.isidentifier() for h in self.hosts) or len(set(self.hosts)) != len(self.hosts):
+            raise MessageError(join(path, "hosts"), "not distinct host ids (h0, h1, ...)")
+        if self.host and (len(self.host) != n or max(self.host) >= len(self.hosts)):
+            raise MessageError(join(path, "host"), f"not one index into hosts per node ({n})")
         if self.positions is not None and len(self.positions) != n:
             raise MessageError(join(path, "positions"), f"{len(self.positions)} positions for {n} nodes")
         unknown = set(self.sources) - set(self.ids)
@@ -145,7 +160,8 @@ class Agents(Message):
     took seconds to write and read as one object per link. Agent ``a`` (row
     ``a`` of ``id``, ``index``, ``x0``, ``source``) has the incoming links
     ``indptr[a]`` to ``indptr[a + 1]``; link ``s`` comes from the sender
-    ``column[s]`` (node ``senders[c]``, index ``sender_index[c]``)."""
+    ``column[s]`` (node ``senders[c]``, index ``sender_index[c]``, on host
+    ``sender_host[c]``)."""
 
     id: Annotated[tuple[str, ...], _IDS]
     index: Annotated[tuple[int, ...], Ints(0, MAX_ITEMS)]
@@ -154,6 +170,7 @@ class Agents(Message):
     indptr: Annotated[tuple[int, ...], Ints(0, MAX_ITEMS)]
     senders: Annotated[tuple[str, ...], _IDS]
     sender_index: Annotated[tuple[int, ...], Ints(0, MAX_ITEMS)]
+    sender_host: Annotated[tuple[str, ...], _IDS]
     column: Annotated[tuple[int, ...], Ints(0, MAX_ITEMS)]
     weight: Annotated[tuple[float, ...], Floats(lo=0.0, nan=False)]
     delay: Annotated[tuple[int, ...], Ints(0, 1 << 20)]
@@ -177,8 +194,9 @@ class Agents(Message):
         for name in ("weight", "delay", "jitter", "loss", "key"):
             if len(getattr(self, name)) != links:
                 raise MessageError(join(path, name), f"{len(getattr(self, name))} values for {links} links")
-        if len(self.sender_index) != len(self.senders):
-            raise MessageError(join(path, "sender_index"), f"not one per sender ({len(self.senders)})")
+        for name in ("sender_index", "sender_host"):
+            if len(getattr(self, name)) != len(self.senders):
+                raise MessageError(join(path, name), f"not one per sender ({len(self.senders)})")
         if links and max(self.column) >= len(self.senders):
             raise MessageError(join(path, "column"), f"names a sender past the {len(self.senders)} there are")
 
@@ -355,21 +373,6 @@ class Stop(Message, what="stop"):
     published: Annotated[int, Int(0)]
     #: The same per host (a regional recorder counts its own hosts' states: ``dbmc record --hosts``).
     hosts: Annotated[dict[str, Any], Json(obj=True), OMIT] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class HostAgents(Message, what="host agents"):
-    """Each host's agents (node indices, as ``ctrl/config`` lists the ids): what
-    a regional recorder (``dbmc record --hosts``) subscribes to."""
-
-    hosts: Annotated[dict[str, Any], Json(obj=True)]
-
-    def check(self, path: str) -> None:
-        for h, agents in self.hosts.items():
-            if not isinstance(agents, list) or not all(
-                isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in agents
-            ):
-                raise MessageError(join(join(path, "hosts"), h), "not a list of node indices")
 
 
 # -- truth ------------------------------------------------------------------------

@@ -15,7 +15,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -80,8 +80,10 @@ def event_messages(e: TimelineEntry) -> list[EventMessage]:
     return out
 
 
-def describe(p: Prepared, run: str) -> RunDescription:
+def describe(p: Prepared, run: str, hosts: Mapping[str, Sequence[int]]) -> RunDescription:
+    """The run as every tool sees it; ``hosts``: each host's agents (node indices)."""
     sc, topo = p.scenario, p.topo
+    host = host_index(hosts, topo.n)
     return RunDescription(
         run=run,
         ids=tuple(topo.ids),
@@ -95,7 +97,25 @@ def describe(p: Prepared, run: str) -> RunDescription:
         sources=tuple(p.truth.sources),
         timeline=timeline(p),
         scenario=sc.to_dict(),
+        hosts=tuple(hosts),
+        host=tuple(host.tolist()),
     )
+
+
+def host_index(hosts: Mapping[str, Sequence[int]], n: int) -> np.ndarray:
+    """Each of the ``n`` nodes' host, an index into ``hosts`` (each host's agents, node indices)."""
+    host = np.full(n, -1, dtype=np.int64)
+    for k, agents in enumerate(hosts.values()):
+        host[np.asarray(agents, dtype=np.int64)] = k
+    if (host < 0).any():
+        raise DbmcError(f"node index {int(np.argmax(host < 0))} is on no host")
+    return host
+
+
+def host_of(hosts: Mapping[str, Sequence[int]], n: int) -> tuple[str, ...]:
+    """Each of the ``n`` nodes' host id (``hosts``: each host's agents): what its state's key names."""
+    names = list(hosts)
+    return tuple(names[k] for k in host_index(hosts, n).tolist())
 
 
 def restart_states(p: Prepared) -> dict[int, dict[int, float]]:
@@ -154,6 +174,8 @@ def host_slice(
     restarts: dict[int, dict[int, float]] | None = None,
     digests: bool = True,
     rows: Sequence[TruthSlice] | None = None,
+    *,
+    host_of: Sequence[str],
 ) -> HostSlice:
     """Config of one agent host; ``agents`` are node indices it hosts;
     ``truths`` the run's truth messages (each sliced to these agents);
@@ -162,7 +184,8 @@ def host_slice(
     computed here when not given; ``digests``: whether the host sends
     digests at all (not when the orchestrator follows the states); ``rows``:
     the digests' truths for these agents under faults (``dbmc.digest.slices``),
-    instead of ``truths`` sliced."""
+    instead of ``truths`` sliced; ``host_of``: each node's host id (``host_of``),
+    which its senders' state keys name."""
     topo, sc = p.topo, p.scenario
     # An event tells a host only which of *its* agents are sources from then on.
     flag_events = tuple(
@@ -173,7 +196,7 @@ def host_slice(
         )
         for e in p.events
     )
-    table = agent_table(p, agents)
+    table = agent_table(p, agents, host_of)
     return HostSlice(
         run=run,
         gain=p.gain.params(),
@@ -197,9 +220,9 @@ def host_slice(
     )
 
 
-def agent_table(p: Prepared, agents: list[int]) -> Agents:
+def agent_table(p: Prepared, agents: list[int], host_of: Sequence[str]) -> Agents:
     """The columns of ``agents`` (node indices) and their incoming links, the
-    senders numbered in the order they first appear."""
+    senders numbered in the order they first appear (``host_of``: each node's host id)."""
     topo, lk = p.topo, p.links
     rows = np.asarray(agents, dtype=np.int64)
     lo, hi = topo.indptr[rows].astype(np.int64), topo.indptr[rows + 1].astype(np.int64)
@@ -220,6 +243,7 @@ def agent_table(p: Prepared, agents: list[int]) -> Agents:
         indptr=tuple(indptr.tolist()),
         senders=tuple(ids[int(j)] for j in nodes[order]),
         sender_index=tuple(nodes[order].tolist()),
+        sender_host=tuple(host_of[int(j)] for j in nodes[order]),
         column=tuple(rank[inverse.reshape(-1)].tolist()),
         weight=tuple(topo.weight[slots].astype(np.float64).tolist()),
         delay=tuple(lk.delay[slots].tolist()),
@@ -254,6 +278,7 @@ class HostConfig:
     indptr: np.ndarray
     senders: tuple[str, ...]
     sender_index: np.ndarray  # (S,) node index of each sender
+    sender_hosts: tuple[str, ...]  # (S,) each sender's host id (its state's key names it)
     column: np.ndarray  # (slots,) sender column per slot
     weight: np.ndarray
     links: Links
@@ -300,6 +325,7 @@ class HostConfig:
             indptr=indptr,
             senders=t.senders,
             sender_index=sender_index,
+            sender_hosts=t.sender_host,
             column=column,
             weight=np.array(t.weight, dtype=np.float64),
             links=links,

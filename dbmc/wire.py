@@ -17,7 +17,7 @@ format ``<4sIqddiId``):
 Version 1 is the first 40 bytes alone (no ``aux``); ``decode`` still reads
 it (``aux`` = 0), so do readers of old payloads (``DTYPE_V1``).
 
-The node *id* travels in the key (``dbmc/<run>/state/<node>``); the index lets
+The node *id* travels in the key (``dbmc/<run>/state/<host>/<node>``); the index lets
 a receiver check key and payload agree without a string lookup.
 """
 

@@ -15,7 +15,8 @@ JSON (message encoding ``json``) with a JSON Schema (schema encoding
 Recordings of ``FORMAT`` 1 hold states as JSON objects (schema ``dbmc.State``,
 ``{"node", "index", "round", "t", "x", "epoch", "e"}``); ``is_state`` knows both.
 
-Topics are the Zenoh keys with a leading ``/`` (``/dbmc/<run>/state/<node>``),
+Topics are the Zenoh keys with a leading ``/``
+(``/dbmc/<run>/state/<host>/<node>``; ``state/<node>`` before 2026-12-18),
 one channel per key: a state on its node's channel; JSON payloads (config,
 truth, events, control, host stats) are written as received. The recorder
 adds ``/dbmc/<run>/recorder/{topology,errors,rejected}`` and, at a proper

@@ -9,7 +9,7 @@ The router (embedded in the orchestrator, a zenohd, or each ``dbmc router
 --secure`` of a mesh) then grants by the certificate's common name, denying
 everything else (``acl``):
 
-- host H: put only on its own agents' ``state/<node>`` keys and on
+- host H: put only on its own agents' state keys (``state/H/<node>``) and on
   ``host/H/**``; its one liveliness token ``alive/H``;
   subscribe to states and ``ctrl/**``, query ``ctrl/config``;
 - recorder: subscribe to and query the run's keys, its own token;
@@ -180,7 +180,7 @@ def acl(run: str, hosts: Mapping[str, Sequence[str]], routers: Sequence[str] = (
                 f"put-{h}",
                 ["put", "declare_queryable", "reply"],  # host/<H>/digests: lost digests asked for again
                 ["ingress"],
-                [keys.state(run, n) for n in nodes] + [keys.host(run, h, "**")],
+                [keys.state(run, h, n) for n in nodes] + [keys.host(run, h, "**")],
             )
         )
         rules.append(_rule(f"alive-{h}", ["liveliness_token"], ["ingress"], [keys.alive(run, h)]))

@@ -19,7 +19,7 @@ The rule (also in docs/swarm.md, "Digests"):
   recorder of ours that stays to be asked for the dead agents' last states
   (``--no-record``, an external recorder, ``--recorder-optional``,
   ``--restart-recorder``), or the clock is realtime: every state on
-  ``state/<node>`` with the fault-aware ``Trajectory`` and the faults'
+  ``state/<host>/<node>`` with the fault-aware ``Trajectory`` and the faults'
   ``PublishPlan``; the hosts send no digests.
 
 Either way complete rounds go, in order, into the ``Trajectory``, so a
@@ -90,7 +90,7 @@ class Collector(Protocol):
 
 
 class StateCollector:
-    """Rounds from every state on ``state/*`` (no recorder of ours to ask when a host dies, or realtime)."""
+    """Rounds from every state on ``state/*/*`` (no recorder of ours to ask when a host dies, or realtime)."""
 
     def __init__(
         self,

@@ -4,8 +4,7 @@ Serves the run config on ``ctrl/config`` (a host's slice for ``?host=H``,
 the public description without parameters), free slices on ``ctrl/claim``
 (external hosts started with ``--host auto``; each slice answered once),
 the truth on ``truth`` and the round it has followed the run to on
-``ctrl/round`` (a replacement recorder's start), each host's agents on
-``ctrl/hosts`` (a regional recorder's states); holds a liveliness token on ``ctrl/orchestrator``
+``ctrl/round`` (a replacement recorder's start); holds a liveliness token on ``ctrl/orchestrator``
 (agent hosts stop when it vanishes); publishes ``ctrl/start``, ``ctrl/stop``,
 the events and the hosts' digest truths. The Zenoh callbacks only enqueue:
 the run's thread takes what they heard from ``items`` (and the rejoin
@@ -38,7 +37,6 @@ from dbmc.faults import FaultSchedule
 from dbmc.messages import (
     Claim,
     EventMessage,
-    HostAgents,
     HostSlice,
     RunDescription,
     Start,
@@ -123,16 +121,15 @@ class ControlPlane:
 
     def _declare(self, s: zenoh.Session) -> list[Any]:
         run, p, follow = self.run, self.p, self.follow
-        self.describe = runconfig.describe(p, run).encode()
+        agents = {h: hp.agents for h, hp in self.roster.hosts.items()}
+        self.host_of = runconfig.host_of(agents, p.topo.n)
+        self.describe = runconfig.describe(p, run, agents).encode()
         restarts = runconfig.restart_states(p)
         rows = follow.truth_rows(p.faults)
         self.slices = {
             h: self._slice(p, hp.agents, restarts, rows).encode() for h, hp in self.roster.hosts.items()
         }
         self.truth_bytes = [t.encode() for t in self.truths]
-        self.host_agents = HostAgents(
-            {h: [int(i) for i in hp.agents] for h, hp in self.roster.hosts.items()}
-        ).encode()
         lv = s.liveliness()
         self._refuse_clash(s)
         self.pub_truth = s.declare_publisher(keys.truth(run), **net.RELIABLE)
@@ -146,7 +143,6 @@ class ControlPlane:
             lv.declare_subscriber(keys.alive_all(run), self._on_alive, history=True),
             lv.declare_subscriber(keys.recorders_alive(run), self._on_recorder, history=True),
             s.declare_queryable(keys.ctrl(run, "config"), self._on_config),
-            s.declare_queryable(keys.ctrl(run, "hosts"), self._on_hosts),
             s.declare_queryable(keys.ctrl(run, "claim"), self._on_claim),
             s.declare_queryable(keys.ctrl(run, "rejoin"), self._on_rejoin),
             s.declare_queryable(keys.truth(run), self._on_truth),
@@ -173,6 +169,7 @@ class ControlPlane:
             restarts,
             self.follow.by_digest,
             None if rows is None else digest_mod.slices(rows, agents),
+            host_of=self.host_of,
         )
 
     def rejoin_slice(self, schedule: FaultSchedule, agents: np.ndarray) -> HostSlice:
@@ -228,10 +225,6 @@ class ControlPlane:
         else:
             hosts = ", ".join(self.roster.hosts)
             query.reply_err(f"run {self.run} has no host {host!r}; its hosts: {hosts}")
-
-    def _on_hosts(self, query: zenoh.Query) -> None:
-        """Each host's agents, for a regional recorder (``dbmc record --hosts``)."""
-        query.reply(query.key_expr, self.host_agents)
 
     def recorder_of(self, host: str) -> str | None:
         """The session whose ``recorder/heard`` answers on ``host``'s agents are

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from dbmc import digest as digest_mod
-from dbmc import keys
+from dbmc import keys, runconfig
 from dbmc.faults import FaultSchedule, PublishPlan
 from dbmc.scenario import Prepared
 from dbmc.trajectory import Trajectory
@@ -82,7 +82,7 @@ class Follow(Protocol):
 
 
 class StateFollow:
-    """Every state on ``state/*`` (``orchestrator.collector.StateCollector``)."""
+    """Every state on ``state/*/*`` (``orchestrator.collector.StateCollector``)."""
 
     by_digest = False
     every = 0
@@ -93,7 +93,10 @@ class StateFollow:
         self.p, self.hosts = p, hosts
         self.feed_key = keys.states(run)
         self.states = StateCollector(
-            {keys.state(run, nid): i for i, nid in enumerate(p.topo.ids)},
+            {
+                k: i
+                for i, k in enumerate(keys.state_keys(run, runconfig.host_of(hosts, p.topo.n), p.topo.ids))
+            },
             traj,
             p.rounds,
             hold=p.scenario.run.clock == "realtime",

@@ -10,10 +10,11 @@ reference-simulator run, message for message what a lockstep swarm publishes).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -26,6 +27,7 @@ from dbmc.errors import DbmcError
 from dbmc.messages import EventMessage, RunDescription, Stop, TruthMessage
 from dbmc.scenario import Prepared
 from dbmc.simulate import reference
+from dbmc.topology import split_hosts
 
 
 class Publisher:
@@ -43,7 +45,8 @@ class Publisher:
             session.declare_queryable(keys.truth(run), self._reply_truth),
         ]
         # One put per node, as an agent host's (declared publishers up to net.DECLARED_MAX).
-        self._puts, self._states = net.state_puts(session, [keys.state(run, i) for i in self.ids])
+        state_keys = keys.state_keys(run, describe.host_of(), self.ids)
+        self._puts, self._states = net.state_puts(session, state_keys)
         # ctrl/* and event/* stamped, as the orchestrator's: recorders ignore unstamped ones.
         self._ctrl: dict[str, net.Stamped] = {}
         self.published = 0
@@ -112,14 +115,22 @@ class Feed:
     events: dict[int, list[EventMessage]]  # round -> what is announced then
     dt: float
 
+    @functools.cached_property
+    def state_keys(self) -> list[str]:
+        """Each node's state key (``dbmc.keys.state``, its host as the description says)."""
+        d = self.describe
+        return keys.state_keys(d.run, d.host_of(), d.ids)
+
     def payloads(self, k: int) -> Iterator[tuple[int, bytes]]:
         t, ep = k * self.dt, int(self.epochs[k])
         for i, x in enumerate(self.x[k].tolist()):
             yield i, wire.encode(wire.State(i, k, t, x, ep))
 
 
-def reference_feed(p: Prepared, run: str) -> Feed:
-    """Run the reference simulator keeping every round, and lay it out as messages."""
+def reference_feed(p: Prepared, run: str, hosts: Mapping[str, Sequence[int]] | None = None) -> Feed:
+    """Run the reference simulator keeping every round, and lay it out as
+    messages; ``hosts``: each host's agents (default: as a swarm of
+    ``run.procs`` hosts has them)."""
     need_mb = (p.rounds + 1) * p.topo.n * 8 / 1e6 + 1
     sc = replace(p.scenario, run=replace(p.scenario.run, record_budget_mb=need_mb))
     res = reference(replace(p, scenario=sc))
@@ -134,7 +145,8 @@ def reference_feed(p: Prepared, run: str) -> Feed:
     for e in runconfig.timeline(p):
         events.setdefault(e.round, []).extend(runconfig.event_messages(e))
     epochs = np.array([p.gain.epoch(k * dt) for k in range(p.rounds + 1)], dtype=np.int64)
-    return Feed(runconfig.describe(p, run), truths, res.rec_x, epochs, events, dt)
+    split = split_hosts(p.topo, max(1, p.scenario.run.procs)) if hosts is None else hosts
+    return Feed(runconfig.describe(p, run, split), truths, res.rec_x, epochs, events, dt)
 
 
 def publish_feed(

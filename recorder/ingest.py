@@ -94,7 +94,7 @@ class Recorder:
         self.rounds = live.rounds
         self.rounds_planned = describe.rounds
         self.state_prefix = keys.state_prefix(run)
-        self.key_index = {keys.state(run, node): i for i, node in enumerate(self.ids)}
+        self.key_index = {k: i for i, k in enumerate(keys.state_keys(run, describe.host_of(), self.ids))}
         self.event_prefix = keys.event_prefix(run)
         self.truth_key = keys.truth(run)
         self.stop_key = keys.ctrl(run, "stop")

@@ -66,9 +66,7 @@ RCVBUF = 64 * 1024
 BATCH = 1024
 
 
-def open_session(
-    endpoint: str | Sequence[str], timeout: float, secure: Path | None = None
-) -> zenoh.Session:
+def open_session(endpoint: str | Sequence[str], timeout: float, secure: Path | None = None) -> zenoh.Session:
     """A client session on the run's router (the agents' helper, retrying),
     with the recorder's certificate if ``secure``."""
     return net.open_client(endpoint, timeout, rcvbuf=RCVBUF, secure=security.of(secure, "recorder"))
@@ -183,9 +181,9 @@ def _record(
     if hosts is None:
         layout.check_state_channels(len(describe.ids), f"the recording of run {run!r}")
     else:  # a region: nothing is sent before its token is up (the agents wait for ctrl/start)
-        mine = (hosts, region.fetch_agents(session, run, hosts, orchestrator, args.config_timeout))
+        mine = (hosts, region.agents_of(describe, hosts))
         layout.check_state_channels(len(mine[1]), f"the recording of region {name} of run {run!r}")
-        sub = region.RegionSubscriber(session, run, [describe.ids[i] for i in mine[1]], hosts)
+        sub = region.RegionSubscriber(session, run, hosts)
     # A replacement (a continuation) joins a run well under way: its far-ahead
     # window starts where the orchestrator says the run is.
     since = fetch_round(session, run, orchestrator, args.config_timeout) - 1 if args.part else None

@@ -1,18 +1,21 @@
-"""A regional recorder's subscriptions (``dbmc record --hosts h0,h1``): the
-state keys of its hosts' agents, one key each, and the run's control
-messages, events, truth and its hosts' own messages, all into one queue.
+"""A regional recorder's subscriptions (``dbmc record --hosts h0,h1``): its
+hosts' state keys (``state/<H>/*``, one key expression per host), the run's
+control messages, events, truth and its hosts' own messages (``host/<H>/**``).
 
-One key per agent is what keeps the other regions' states off this
-recorder's link: its router forwards only what a subscription matches, so
-on a line of routers each recorder takes its own router's states and
-nothing crosses a link to reach it (the agents subscribe the same way to
-their remote senders). Each subscriber has its own ``FifoChannel`` (a
-Python callback per sample would wait for the interpreter while the loop
-works: at 4,000 states a round the router cut such a recorder off as
-stalled); ``try_recv`` takes what waits in all of them, the control
-channels first, in one pass (about 0.5 ms for 4,000 empty channels), and
-after a pass that found nothing none for ``IDLE_S``. A full channel pushes
-back on its publisher as the one recorder's bounded queue does.
+A state's key names its host, and that is what keeps the other regions'
+states off this recorder's link: its router forwards only what a
+subscription matches, so on a line of routers each recorder takes its own
+router's states and nothing crosses a link to reach it (the agents
+subscribe to their remote senders' keys the same way). Each subscriber has
+its own ``FifoChannel`` (a Python callback per sample would wait for the
+interpreter while the loop works: at 4,000 states a round the router cut
+such a recorder off as stalled); ``try_recv`` takes what waits in all of
+them, the control channels first, in one pass, and after a pass that found
+nothing none for ``IDLE_S``. A full channel pushes back on its publisher as
+the one recorder's bounded queue does.
+
+A region's agents are the nodes the run's description puts on its hosts
+(``RunDescription.host_of``).
 """
 
 from __future__ import annotations
@@ -24,10 +27,9 @@ from typing import Any
 
 import zenoh
 
-import net
 from dbmc import keys
 from dbmc.errors import DbmcError
-from dbmc.messages import HostAgents
+from dbmc.messages import RunDescription
 
 
 def parse_hosts(text: str) -> tuple[str, ...]:
@@ -44,27 +46,20 @@ def name(hosts: Sequence[str]) -> str:
     return "+".join(hosts)
 
 
-def fetch_agents(
-    session: zenoh.Session, run: str, hosts: Sequence[str], orchestrator: str | None, timeout: float
-) -> list[int]:
-    """The node indices of ``hosts``' agents, as the run's orchestrator says (``ctrl/hosts``)."""
-    got = net.fetch_from(
-        session,
-        keys.ctrl(run, "hosts"),
-        HostAgents.decode,
-        timeout,
-        f"no host list from the orchestrator of run {run!r}",
-        "is the run live, and launched by a dbmc that serves ctrl/hosts?",
-        replier=orchestrator,
-    )[0].hosts
-    unknown = [h for h in hosts if h not in got]
+def agents_of(describe: RunDescription, hosts: Sequence[str]) -> list[int]:
+    """The node indices of ``hosts``' agents, as the run's description says."""
+    unknown = [h for h in hosts if h not in describe.hosts]
     if unknown:
-        raise DbmcError(f"--hosts: run {run!r} has no host {', '.join(unknown)}; its hosts: {', '.join(got)}")
-    return sorted(int(i) for h in hosts for i in got[h])
+        raise DbmcError(
+            f"--hosts: run {describe.run!r} has no host {', '.join(unknown)}; "
+            f"its hosts: {', '.join(describe.hosts)}"
+        )
+    wanted = set(hosts)
+    return [i for i, h in enumerate(describe.host_of()) if h in wanted]
 
 
-#: Samples a subscriber holds (one agent's states: one a round).
-DEPTH = 64
+#: Samples each subscriber holds (the one recorder's queue: ``recorder.record.QUEUE``).
+DEPTH = 1 << 12
 #: After a pass over the channels that found nothing, none for this long.
 IDLE_S = 0.005
 
@@ -72,14 +67,10 @@ IDLE_S = 0.005
 class RegionSubscriber:
     """The subscriptions, and ``try_recv`` as a ``FifoChannel`` subscriber has it."""
 
-    def __init__(self, session: zenoh.Session, run: str, nodes: Sequence[str], hosts: Sequence[str]) -> None:
-        """``nodes``: the ids of the region's agents."""
-        wanted = [keys.state(run, node) for node in nodes]
+    def __init__(self, session: zenoh.Session, run: str, hosts: Sequence[str]) -> None:
         patterns = [keys.ctrl(run, "**"), keys.events(run), keys.truth(run)]
-        patterns += [keys.host(run, h, "**") for h in hosts]
-        fifo = zenoh.handlers.FifoChannel
-        self._subs = [session.declare_subscriber(k, fifo(1 << 12)) for k in patterns]
-        self._subs += [session.declare_subscriber(k, fifo(DEPTH)) for k in wanted]
+        patterns += [k for h in hosts for k in (keys.host(run, h, "**"), keys.host_states(run, h))]
+        self._subs = [session.declare_subscriber(k, zenoh.handlers.FifoChannel(DEPTH)) for k in patterns]
         self._waiting: deque[Any] = deque()
         self._idle_until = 0.0
 

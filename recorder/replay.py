@@ -5,7 +5,7 @@ Messages go out in the order they were recorded, at the recorded pace
 (receive times) × ``--speed``, or as fast as possible with ``--fast``. The
 rerun stream is built by the same code as the recorder's (``LiveView``).
 With ``--republish RUN``, states go out in the wire format on
-``dbmc/RUN/state/<node>``, the config and truth are served as queryables,
+``dbmc/RUN/state/<host>/<node>``, the config and truth are served as queryables,
 events and host stats are put on their keys and a ``ctrl/stop`` with the
 count of republished states ends the replay: a recorder of RUN records it
 like a live run. With ``--foxglove HOST:PORT`` a Foxglove WebSocket server
@@ -203,7 +203,7 @@ def _stream(
     n_states = len(s_ns)
     idx, rnd, t, x, ep, aux = (a.tolist() for a in (rec.index, rec.round, rec.t, rec.x, rec.epoch, rec.aux))
     ids = rec.ids
-    state_keys = [keys.state(rec.run, i) for i in ids]
+    state_keys = keys.state_keys(rec.run, rec.describe.host_of(), ids)
     errors_key = _errors_key(rec)
     with tqdm(total=n_states, unit="state", desc="replay", delay=1.0, disable=None, leave=False) as bar:
         for i in range(n_states + 1):

@@ -17,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +31,11 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 import net
-from dbmc import keys, scenario, wire
+from dbmc import keys, runconfig, scenario, wire
 from dbmc.result import Result
 from dbmc.scenario import Prepared
 from dbmc.simulate import reference
+from dbmc.topology import split_hosts
 from dbmc_cli.main import build_parser
 from dbmc_cli.main import main as cli_main
 from dbmc_io import parts, reader, scenario_args
@@ -388,6 +389,16 @@ def prepared(source: dict[str, Any] | Path, *flags: str) -> Prepared:
         return scenario_args.load(build_parser().parse_args(["simulate", str(source), *flags]))
     sc = scenario.from_dict(source)
     return scenario.prepare(sc, scenario.build_graph(sc.graph))
+
+
+def hosts_of(p: Prepared, groups: Sequence[np.ndarray]) -> tuple[str, ...]:
+    """Each node's host id when hosts ``h0``, ``h1``, ... hold ``groups`` (node indices)."""
+    return runconfig.host_of({f"h{h}": g for h, g in enumerate(groups)}, p.topo.n)
+
+
+def swarm_state_keys(p: Prepared, run: str, procs: int) -> list[str]:
+    """Each node's state key in a swarm of ``procs`` hosts (``dbmc.topology.split_hosts``)."""
+    return keys.state_keys(run, runconfig.host_of(split_hosts(p.topo, procs), p.topo.n), p.topo.ids)
 
 
 def reference_of(path: Path, *flags: str) -> Result:

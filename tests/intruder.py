@@ -7,7 +7,8 @@
 with a certificate of another CA (``FOREIGN``, another ``dbmc certs``); then,
 certified by the run's CA, as ``mallory`` (a name no policy knows) it
 subscribes to everything of the run, and as host ``h0`` it publishes states
-of h1's agents (``INDEX=NODE``: index and id, x = -50), on ``host/h1/forged``, a ``ctrl/stop``,
+of h1's agents on their keys (``state/h1/NODE``; ``INDEX=NODE``: index and id, x = -50),
+on ``host/h1/forged``, a ``ctrl/stop``,
 and on its own ``host/h0/probe`` (allowed: the proof that its puts travel).
 ``witness``, the recorder's certificate, counts what of that arrives.
 
@@ -79,7 +80,7 @@ def intrude(endpoint: str, certs: Path, foreign: Path, run: str, nodes: list[str
             for agent in nodes:
                 index, node = agent.split("=", 1)
                 forged = wire.State(int(index), 1 + rounds, 0.0, FORGED_X)
-                rogue.put(keys.state(run, node), wire.encode(forged))
+                rogue.put(keys.state(run, "h1", node), wire.encode(forged))
             rogue.put(keys.host(run, "h1", "forged"), b"forged")
             rogue.put(keys.host(run, "h0", "probe"), endpoint.encode())
             rogue.put(keys.ctrl(run, "stop"), Stop("forged", 0).encode())
@@ -102,7 +103,7 @@ def witness(endpoint: str, certs: Path, run: str) -> dict[str, object]:
         counts["probe " + sample.payload.to_string() if what == "probe" else what] += 1
 
     with zenoh.open(client(endpoint, certs / "ca.pem", Secure(certs, "recorder"))) as session:
-        session.declare_subscriber(keys.under(run, "state/*"), on_state)
+        session.declare_subscriber(keys.states(run), on_state)
         session.declare_subscriber(keys.under(run, "host/*/forged"), on_host)
         session.declare_subscriber(keys.under(run, "host/*/probe"), on_host)
         print("ready", flush=True)

@@ -14,7 +14,7 @@ from dbmc.messages import HostSlice
 from dbmc.runconfig import HostConfig
 from dbmc.simulate import reference
 from dbmc.topology import split
-from tests.helpers import prepared
+from tests.helpers import hosts_of, prepared
 
 
 def agents_scenario(**links: Any) -> dict[str, Any]:
@@ -34,7 +34,8 @@ def agents_scenario(**links: Any) -> dict[str, Any]:
 def agent_sets(p: scenario.Prepared, groups: list[np.ndarray]) -> list[AgentSet]:
     """One set per group, from the slice the orchestrator would serve (through its encoding)."""
     truths = [runconfig.truth_message(0, p.scenario.run.dt, tuple(p.truth.sources), p.truth)]
-    slices = [runconfig.host_slice(p, "t", g.tolist(), truths, 1).encode() for g in groups]
+    host_of = hosts_of(p, groups)
+    slices = [runconfig.host_slice(p, "t", g.tolist(), truths, 1, host_of=host_of).encode() for g in groups]
     return [AgentSet(HostConfig.from_slice(HostSlice.decode(s))) for s in slices]
 
 

@@ -19,7 +19,7 @@ from dbmc.topology import split
 from dbmc.trajectory import Trajectory
 from orchestrator.collector import DigestCollector
 from orchestrator.swarm import truth_messages
-from tests.helpers import prepared
+from tests.helpers import hosts_of, prepared
 
 
 def digests_scenario(budget_mb: float) -> dict[str, Any]:
@@ -65,7 +65,7 @@ def host_digests(p: scenario.Prepared, groups: list[np.ndarray], burst: int) -> 
     xs = every_round(p)
     out: dict[str, list[bytes]] = {}
     for h, g in enumerate(groups):
-        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride)
+        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, host_of=hosts_of(p, groups))
         dg = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
         msgs = out[f"h{h}"] = []
         for k in range(p.rounds + 1):
@@ -218,7 +218,9 @@ def test_digests_under_scheduled_faults_are_the_state_path_bit_for_bit() -> None
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, True)
     truths = truth_messages(p, traj)
     for h, g in enumerate(groups):
-        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, rows=slices(rows, g))
+        sl = runconfig.host_slice(
+            p, "t", g.tolist(), truths, traj.stride, rows=slices(rows, g), host_of=hosts_of(p, groups)
+        )
         dg = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
         for k in range(p.rounds + 1):
             dg.add(k, xs[k, g])
@@ -248,7 +250,7 @@ def test_a_lost_digest_is_asked_for_again_and_nothing_is_lost() -> None:
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, trajectory(p), p.rounds, True)
     diggers = []
     for h, g in enumerate(groups):
-        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride)
+        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, host_of=hosts_of(p, groups))
         diggers.append(Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}"))
     lost = 0
     for k in range(p.rounds + 1):
@@ -317,7 +319,15 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, False)
     diggers = {}
     for h, g in enumerate(groups):
-        sl = runconfig.host_slice(p, "t", g.tolist(), truth_messages(p, traj), 0, rows=slices(before, g))
+        sl = runconfig.host_slice(
+            p,
+            "t",
+            g.tolist(),
+            truth_messages(p, traj),
+            0,
+            rows=slices(before, g),
+            host_of=hosts_of(p, groups),
+        )
         diggers[f"h{h}"] = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
 
     def run_to(h: str, k: int) -> None:

@@ -15,7 +15,7 @@ import zenoh
 import net
 from dbmc import keys, wire
 from dbmc.messages import Digest, HostStats, Stop
-from tests.helpers import LINE, Rounds, finish, info, launch, prepared, write
+from tests.helpers import LINE, Rounds, finish, info, launch, prepared, swarm_state_keys, write
 
 pytestmark = pytest.mark.swarm
 
@@ -106,7 +106,7 @@ def test_a_flood_ahead_cannot_walk_the_window_and_fails_the_run_naming_it(
         dt=0.01,
         timeline="",
     )
-    ids = prepared(sc).topo.ids
+    state_keys = swarm_state_keys(prepared(sc), "fa", 2)
     proc = launch(
         swarm_procs,
         sc,
@@ -128,7 +128,7 @@ def test_a_flood_ahead_cannot_walk_the_window_and_fails_the_run_naming_it(
 
     with zenoh.open(net.config("client", connect=swarm_router)) as s:
         sub = s.declare_subscriber(keys.ctrl("fa", "round"), on_round)
-        pubs = [s.declare_publisher(keys.state("fa", node), **net.RELIABLE) for node in ids]
+        pubs = [s.declare_publisher(key, **net.RELIABLE) for key in state_keys]
         while not (said and said[-1] > 0):
             assert heard.wait(60) and proc.poll() is None, "no ctrl/round from the orchestrator"
             heard.clear()
@@ -143,7 +143,9 @@ def test_a_flood_ahead_cannot_walk_the_window_and_fails_the_run_naming_it(
     assert "foreign states at round" in doc["error"] and "--secure" in doc["error"], doc["error"]
     assert "--no-record" not in doc["error"]
     st = info(tmp_path / "fa.mcap")["states"]
-    assert st["rejected"].get("far_ahead", 0) >= 8 * len(ids), st["rejected"]  # LAG_MAX + AHEAD < 8 steps
+    assert st["rejected"].get("far_ahead", 0) >= 8 * len(state_keys), st[
+        "rejected"
+    ]  # LAG_MAX + AHEAD < 8 steps
     assert st["rejected"].get("duplicate", 0) >= 1, st["rejected"]
 
 

@@ -47,7 +47,7 @@ def record(path: Path, writer: str = "mcap", claim: int = 0) -> Path:
         rec.on_sample(keys.truth(RUN), truth.encode(), 1, 0.0)
     for k in range(len(feed.x)):
         for i, payload in feed.payloads(k):
-            rec.on_sample(keys.state(RUN, feed.describe.ids[i]), payload, 1000 + k, k / 100)
+            rec.on_sample(feed.state_keys[i], payload, 1000 + k, k / 100)
     rec.tick(1e9, everything=True)
     log.message(rec.rounds_key, 2, rec.per_round.message())
     counts = rec.counts("done")

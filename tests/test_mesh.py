@@ -235,6 +235,10 @@ def test_compose_files_pass_composes_own_check(name: str, profiles: list[str | N
 
 
 #: A host slice small enough to read (one agent, one incoming link).
+#: ``Agents``' columns, in order: one agent and its one incoming link.
+ONE_AGENT = (
+    ("a",), (0,), (2.0,), (1,), (0, 1), ("b",), (1,), ("h1",), (0,), (1.0,), (1,), (0,), (0.0,), (9,)
+)  # fmt: skip
 SLICE = HostSlice.decode(
     json.dumps(
         {
@@ -249,9 +253,7 @@ SLICE = HostSlice.decode(
             "seed": 3,
             "perturbation": {"kind": "none"},
             "events": [],
-            "agents": Agents(
-                ("a",), (0,), (2.0,), (1,), (0, 1), ("b",), (1,), (0,), (1.0,), (1,), (0,), (0.0,), (9,)
-            ).to_obj(),
+            "agents": Agents(*ONE_AGENT).to_obj(),
             "truths": [{"round": 0, "x_star": [0.0]}],
             "sample_every": 1,
             "digests": True,
@@ -362,7 +364,8 @@ def test_a_secure_mesh_runs_and_every_router_keeps_outsiders_and_forgers_out(
     receives nothing; with h0's certificate its states of h1's agents, its
     puts on h1's keys and its ``ctrl/stop`` reach nobody — refused by the
     router it joined, whichever that is — while its puts on h0's own keys
-    cross the mesh (so the refusals are the access control's)."""
+    cross the mesh (so the refusals are the access control's). The run is
+    recorded by one recorder per router, each on its router over TLS."""
     d, foreign = tmp_path / "certs", tmp_path / "foreign"
     routers = ",".join(netns.ROUTER_NAMES.values())
     san = ",".join(netns.ADDRESSES)
@@ -378,7 +381,7 @@ def test_a_secure_mesh_runs_and_every_router_keeps_outsiders_and_forgers_out(
         intruders = {ns: m.spawn(ns, *INTRUDE, m.endpoint(ns), *intrude) for ns in "ABC"}
         for proc in intruders.values():
             ready(proc)
-        doc = swarm(m, "smesh", *SECURE, "--out", str(npz), "--record", str(mcap))
+        doc = swarm(m, "smesh", *SECURE, "--out", str(npz), "--record", str(mcap), *per_router(m))
         attacks = {ns: stopped(proc) for ns, proc in intruders.items()}
         seen = stopped(witness)
     assert not m.leftovers()
@@ -390,11 +393,17 @@ def test_a_secure_mesh_runs_and_every_router_keeps_outsiders_and_forgers_out(
         assert a["rounds"] > 0 and a["mallory_seen"] == 0, (ns, a)
         assert seen.get(f"probe {m.endpoint(ns)}", 0) > 0, (ns, seen)  # h0's own keys do cross
     assert "forged" not in seen and "forged_states" not in seen, seen
-    info = dbmc("info", str(mcap), "--json")
+    # One recorder per router, each on its own router's TLS endpoint: the set is every state once.
+    assert sorted(Path(f).name for f in doc["recordings"]) == ["secure.h0.mcap", "secure.h1.mcap"]
+    info = dbmc("info", str(mcap), "--json", "--verify")
     assert info.returncode == 0, info.stderr
-    st = json.loads(info.stdout)["states"]
+    s = json.loads(info.stdout)
+    st = s["states"]
     assert st["published"] == st["recorded"] == 500 * 51
-    # The recorder refuses h0's probes (its own key, not JSON) and nothing else.
+    regions = s["recording"]["regions"]
+    assert [(r["region"], r["finished"]) for r in regions] == [("h0", True), ("h1", True)]
+    assert all(r["states"] == r["published"] > 0 for r in regions), regions
+    # The recorders refuse h0's probes (its own key, not JSON) and nothing else.
     assert st["duplicates"] == 0 and set(st["rejected"]) <= {"malformed"}, st
 
 

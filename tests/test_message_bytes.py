@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from dbmc import messages as m
-from dbmc.codec import MessageError
+from dbmc.codec import Ints, MessageError
 
 GAIN = {"kind": "ppt", "Ts": 2.5, "delta": 0.1, "tbg": "poly6"}
 FAULT = {"t": 1.5, "kill": ["3", "4"], "until": 2.0}
@@ -24,9 +24,9 @@ def instances() -> dict[str, Any]:
     entry2 = m.TimelineEntry(9, 0.09, None, True)
     agents = m.Agents(
         ("a", "c"), (0, 2), (-2.0, 1e-07), (1, 0), (0, 1, 1),
-        ("b\u00e9",), (1,), (0,), (0.5,), (2,), (1,), (0.25,), (2**64 - 1,),
+        ("b\u00e9",), (1,), ("h1",), (0,), (0.5,), (2,), (1,), (0.25,), (2**64 - 1,),
     )  # fmt: skip
-    agents2 = m.Agents(("c",), (2,), (1e-07,), (0,), (0, 0), (), (), (), (), (), (), (), ())
+    agents2 = m.Agents(("c",), (2,), (1e-07,), (0,), (0, 0), (), (), (), (), (), (), (), (), ())
     flag = m.FlagChange(5, ("a",))
     flag2 = m.FlagChange(7, None, False)
     flag3 = m.FlagChange(8)
@@ -84,6 +84,8 @@ def instances() -> dict[str, Any]:
             ("a",),
             (entry, entry2),
             {"name": "x", "graph": {"kind": "line", "n": 3}, "list": [1, 2.5, None, True]},
+            ("h0", "h1"),
+            (0, 1, 0),
         ),
         "RunDescription_nopos": m.RunDescription(
             "r",
@@ -118,7 +120,6 @@ def instances() -> dict[str, Any]:
         ),
         "Stop": m.Stop("rounds done", 12000),
         "Stop_hosts": m.Stop("rounds done", 12000, {"h0": 7000, "h1": 5000}),
-        "HostAgents": m.HostAgents({"h0": [0, 2], "h1": [1]}),
         "TruthMessage": m.TruthMessage(0, 0.0, ("a",), (0.0, 1.0, 2.5), 2, 0.5),
         "TruthMessage_nozeta": m.TruthMessage(30, 0.3, (), (), 0, None),
         "EventMessage_sources": m.EventMessage(5, 0.05, "sources", {"sources": ("b", "c")}),
@@ -138,24 +139,25 @@ def instances() -> dict[str, Any]:
 EXPECTED: dict[str, bytes] = {
     "TimelineEntry": b'{"round": 5, "t": 0.05, "sources": ["b"], "perturbation": null}',
     "RunDescription": (
-        b'{"format": 1, "run": "r\\u00fcn", "ids": ["a", "b", "c"], "edges": [[0, 1, 1.0], [1, 2, '
-        b'0.5]], "positions": [[0.0, 0.0], [1.0, 0.5], [2.0, -1e+16]], "gain": {"kind": "ppt", '
-        b'"Ts": 2.5, "delta": 0.1, "tbg": "poly6"}, "dt": 0.01, "rounds": 10, "clock": "lockstep", '
-        b'"speed": 1.0, "sources": ["a"], "timeline": [{"round": 5, "t": 0.05, "sources": ["b"], '
-        b'"perturbation": null}, {"round": 9, "t": 0.09, "sources": null, "perturbation": true}], '
-        b'"scenario": {"name": "x", "graph": {"kind": "line", "n": 3}, "list": [1, 2.5, null, true]}}'
+        b'{"format": 1, "run": "r\\u00fcn", "ids": ["a", "b", "c"], "edges": [[0, 1, 1.0], [1, 2, 0.5'
+        b']], "positions": [[0.0, 0.0], [1.0, 0.5], [2.0, -1e+16]], "gain": {"kind": "ppt", "Ts": 2.'
+        b'5, "delta": 0.1, "tbg": "poly6"}, "dt": 0.01, "rounds": 10, "clock": "lockstep", "speed": '
+        b'1.0, "sources": ["a"], "timeline": [{"round": 5, "t": 0.05, "sources": ["b"], "perturbatio'
+        b'n": null}, {"round": 9, "t": 0.09, "sources": null, "perturbation": true}], "scenario": {"'
+        b'name": "x", "graph": {"kind": "line", "n": 3}, "list": [1, 2.5, null, true]}, "hosts": ["h'
+        b'0", "h1"], "host": "AAAAAAAAAAABAAAAAAAAAAAAAAAAAAAA"}'
     ),
     "RunDescription_nopos": (
-        b'{"format": 1, "run": "r", "ids": ["a", "b"], "edges": [], "positions": null, '
-        b'"gain": {"kind": "nominal", "eta": 1.0}, "dt": 0.5, "rounds": 0, "clock": "realtime", '
-        b'"speed": 3.0, "sources": [], "timeline": [], "scenario": {}}'
+        b'{"format": 1, "run": "r", "ids": ["a", "b"], "edges": [], "positions": null, "gain": {"kin'
+        b'd": "nominal", "eta": 1.0}, "dt": 0.5, "rounds": 0, "clock": "realtime", "speed": 3.0, "so'
+        b'urces": [], "timeline": [], "scenario": {}}'
     ),
     "Agents": (
         b'{"id": ["a", "c"], "index": "AAAAAAAAAAACAAAAAAAAAA==", "x0": "AAAAAAAAAMBIr7ya8td6Pg==", '
         b'"source": "AQAAAAAAAAAAAAAAAAAAAA==", "indptr": "AAAAAAAAAAABAAAAAAAAAAEAAAAAAAAA", "sende'
-        b'rs": ["b\\u00e9"], "sender_index": "AQAAAAAAAAA=", "column": "AAAAAAAAAAA=", "weight": "AA'
-        b'AAAAAA4D8=", "delay": "AgAAAAAAAAA=", "jitter": "AQAAAAAAAAA=", "loss": "AAAAAAAA0D8=", "k'
-        b'ey": "//////////8="}'
+        b'rs": ["b\\u00e9"], "sender_index": "AQAAAAAAAAA=", "sender_host": ["h1"], "column": "AAAAAA'
+        b'AAAAA=", "weight": "AAAAAAAA4D8=", "delay": "AgAAAAAAAAA=", "jitter": "AQAAAAAAAAA=", "los'
+        b's": "AAAAAAAA0D8=", "key": "//////////8="}'
     ),
     "FlagChange": b'{"round": 7, "perturbation": false}',
     "FaultIn": (
@@ -176,23 +178,24 @@ EXPECTED: dict[str, bytes] = {
         b'}, "events": [{"round": 5, "sources": ["a"]}, {"round": 7, "perturbation": false}, {"round'
         b'": 8}], "agents": {"id": ["a", "c"], "index": "AAAAAAAAAAACAAAAAAAAAA==", "x0": "AAAAAAAAA'
         b'MBIr7ya8td6Pg==", "source": "AQAAAAAAAAAAAAAAAAAAAA==", "indptr": "AAAAAAAAAAABAAAAAAAAAAE'
-        b'AAAAAAAAA", "senders": ["b\\u00e9"], "sender_index": "AQAAAAAAAAA=", "column": "AAAAAAAAAA'
-        b'A=", "weight": "AAAAAAAA4D8=", "delay": "AgAAAAAAAAA=", "jitter": "AQAAAAAAAAA=", "loss": '
-        b'"AAAAAAAA0D8=", "key": "//////////8="}, "truths": [{"round": 0, "x_star": [0.0, 1.5]}, {"r'
-        b'ound": 50, "x_star": [0.0, 0.0], "skip": [1], "far": [0]}], "sample_every": 4, "faults": {'
-        b'"n": 3, "n_slots": 2, "seed": 12345678901234567890, "slots": [1, 4], "faults": [{"entry": '
-        b'{"t": 0.5, "restart": ["a"], "state": "initial"}, "round": 50, "until": 50, "nodes": [0, 2'
-        b'], "slots": [1], "values": [[0, 1.25]]}, {"entry": {"t": 0.2, "loss": 0.5, "links": [["a",'
-        b' "b"]]}, "round": 20, "until": 30, "nodes": [], "slots": [0, 1], "values": []}]}, "digests'
-        b'": false}'
+        b'AAAAAAAAA", "senders": ["b\\u00e9"], "sender_index": "AQAAAAAAAAA=", "sender_host": ["h1"],'
+        b' "column": "AAAAAAAAAAA=", "weight": "AAAAAAAA4D8=", "delay": "AgAAAAAAAAA=", "jitter": "A'
+        b'QAAAAAAAAA=", "loss": "AAAAAAAA0D8=", "key": "//////////8="}, "truths": [{"round": 0, "x_s'
+        b'tar": [0.0, 1.5]}, {"round": 50, "x_star": [0.0, 0.0], "skip": [1], "far": [0]}], "sample_'
+        b'every": 4, "faults": {"n": 3, "n_slots": 2, "seed": 12345678901234567890, "slots": [1, 4],'
+        b' "faults": [{"entry": {"t": 0.5, "restart": ["a"], "state": "initial"}, "round": 50, "unti'
+        b'l": 50, "nodes": [0, 2], "slots": [1], "values": [[0, 1.25]]}, {"entry": {"t": 0.2, "loss"'
+        b': 0.5, "links": [["a", "b"]]}, "round": 20, "until": 30, "nodes": [], "slots": [0, 1], "va'
+        b'lues": []}]}, "digests": false}'
     ),
     "HostSlice_plain": (
         b'{"format": 1, "run": "r", "gain": {"kind": "nominal", "eta": 1.0}, "dt": 0.01, "rounds": 1'
         b'0, "clock": "lockstep", "speed": 1.0, "absolute": false, "seed": 3, "perturbation": {"kind'
         b'": "none"}, "events": [], "agents": {"id": ["c"], "index": "AgAAAAAAAAA=", "x0": "SK+8mvLX'
         b'ej4=", "source": "AAAAAAAAAAA=", "indptr": "AAAAAAAAAAAAAAAAAAAAAA==", "senders": [], "sen'
-        b'der_index": "", "column": "", "weight": "", "delay": "", "jitter": "", "loss": "", "key": '
-        b'""}, "truths": [{"round": 0, "x_star": [3.0]}], "sample_every": 0, "digests": true}'
+        b'der_index": "", "sender_host": [], "column": "", "weight": "", "delay": "", "jitter": "", '
+        b'"loss": "", "key": ""}, "truths": [{"round": 0, "x_star": [3.0]}], "sample_every": 0, "dig'
+        b'ests": true}'
     ),
     "TruthSlice": b'{"round": 50, "x_star": [0.0, 0.0], "skip": [1], "far": [0]}',
     "Claim": b'{"host": "h1"}',
@@ -203,21 +206,20 @@ EXPECTED: dict[str, bytes] = {
         b'5, "hold": 2, "seed": 4}, "events": [{"round": 5, "sources": ["a"]}, {"round": 7, "perturb'
         b'ation": false}, {"round": 8}], "agents": {"id": ["a", "c"], "index": "AAAAAAAAAAACAAAAAAAA'
         b'AA==", "x0": "AAAAAAAAAMBIr7ya8td6Pg==", "source": "AQAAAAAAAAAAAAAAAAAAAA==", "indptr": "'
-        b'AAAAAAAAAAABAAAAAAAAAAEAAAAAAAAA", "senders": ["b\\u00e9"], "sender_index": "AQAAAAAAAAA="'
-        b', "column": "AAAAAAAAAAA=", "weight": "AAAAAAAA4D8=", "delay": "AgAAAAAAAAA=", "jitter": "'
-        b'AQAAAAAAAAA=", "loss": "AAAAAAAA0D8=", "key": "//////////8="}, "truths": [{"round": 0, "x_'
-        b'star": [0.0, 1.5]}, {"round": 50, "x_star": [0.0, 0.0], "skip": [1], "far": [0]}], "sample'
-        b'_every": 4, "faults": {"n": 3, "n_slots": 2, "seed": 12345678901234567890, "slots": [1, 4]'
-        b', "faults": [{"entry": {"t": 0.5, "restart": ["a"], "state": "initial"}, "round": 50, "unt'
-        b'il": 50, "nodes": [0, 2], "slots": [1], "values": [[0, 1.25]]}, {"entry": {"t": 0.2, "loss'
-        b'": 0.5, "links": [["a", "b"]]}, "round": 20, "until": 30, "nodes": [], "slots": [0, 1], "v'
-        b'alues": []}]}, "digests": false}}'
+        b'AAAAAAAAAAABAAAAAAAAAAEAAAAAAAAA", "senders": ["b\\u00e9"], "sender_index": "AQAAAAAAAAA=",'
+        b' "sender_host": ["h1"], "column": "AAAAAAAAAAA=", "weight": "AAAAAAAA4D8=", "delay": "AgAA'
+        b'AAAAAAA=", "jitter": "AQAAAAAAAAA=", "loss": "AAAAAAAA0D8=", "key": "//////////8="}, "trut'
+        b'hs": [{"round": 0, "x_star": [0.0, 1.5]}, {"round": 50, "x_star": [0.0, 0.0], "skip": [1],'
+        b' "far": [0]}], "sample_every": 4, "faults": {"n": 3, "n_slots": 2, "seed": 123456789012345'
+        b'67890, "slots": [1, 4], "faults": [{"entry": {"t": 0.5, "restart": ["a"], "state": "initia'
+        b'l"}, "round": 50, "until": 50, "nodes": [0, 2], "slots": [1], "values": [[0, 1.25]]}, {"en'
+        b'try": {"t": 0.2, "loss": 0.5, "links": [["a", "b"]]}, "round": 20, "until": 30, "nodes": ['
+        b'], "slots": [0, 1], "values": []}]}, "digests": false}}'
     ),
     "Held": b'{"host": "h0", "round": 120}',
     "Start": b'{"t0": 1765000000.123456}',
     "Stop": b'{"reason": "rounds done", "published": 12000}',
     "Stop_hosts": b'{"reason": "rounds done", "published": 12000, "hosts": {"h0": 7000, "h1": 5000}}',
-    "HostAgents": b'{"hosts": {"h0": [0, 2], "h1": [1]}}',
     "TruthMessage": (
         b'{"round": 0, "t": 0.0, "sources": ["a"], "x_star": [0.0, 1.0, 2.5], "diameter": 2, "zeta": 0.5}'
     ),
@@ -325,3 +327,32 @@ def test_every_message_class_is_pinned() -> None:
     classes = {type(x).__name__ for x in instances().values()}
     declared = {k for k, v in vars(m).items() if isinstance(v, type) and v.__module__ == m.__name__}
     assert declared <= classes | {"HeardAnswer"}  # the "Heard" bytes are a HeardAnswer (encode_heard)
+
+
+def test_a_description_of_before_states_were_keyed_by_host_puts_every_node_on_h0() -> None:
+    """A recording's description written before ``hosts`` and ``host``
+    (format 2 recordings of 2026) still reads: every node on ``h0``."""
+    old = b'{"format": 1, "run": "r", "ids": ["a", "b"], "edges": [], "positions": null, "gain": ' + (
+        b'{"kind": "nominal", "eta": 1.0}, "dt": 0.5, "rounds": 0, "clock": "realtime", "speed": 3.0, '
+        b'"sources": [], "timeline": [], "scenario": {}}'
+    )
+    assert m.RunDescription.decode(old).host_of() == ("h0", "h0")
+
+
+@pytest.mark.parametrize(
+    ("hosts", "host", "problem"),
+    [
+        (["h0", "h0"], (), "distinct host ids"),
+        (["h/0"], (), "distinct host ids"),
+        (["h0"], (0, 1), "one index"),
+    ],
+)
+def test_a_description_with_bad_hosts_is_refused(
+    hosts: list[str], host: tuple[int, ...], problem: str
+) -> None:
+    """Hosts that repeat or are no key chunk, or a ``host`` column not one per node."""
+    obj = json.loads(EXPECTED["RunDescription_nopos"]) | {"hosts": hosts}
+    if host:
+        obj["host"] = Ints(0).write(host)
+    with pytest.raises(m.MessageError, match=problem):
+        m.RunDescription.from_obj(obj)

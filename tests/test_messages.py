@@ -80,6 +80,7 @@ def agents(draw: Any) -> m.Agents:
         tuple(int(x) for x in itertools.accumulate([0, *counts])),
         senders,
         column(st.integers(0, 1000), len(senders)),
+        column(st.sampled_from(["h0", "h1"]), len(senders)),
         column(col, links),
         column(nonneg, links),
         column(st.integers(0, 50), links),
@@ -214,7 +215,9 @@ EXAMPLES: dict[type, Any] = {
         3,
         {"kind": "none"},
         (m.FlagChange(5, ("a",)),),
-        m.Agents(("a",), (0,), (2.0,), (1,), (0, 1), ("b",), (1,), (0,), (1.0,), (1,), (0,), (0.0,), (9,)),
+        m.Agents(
+            ("a",), (0,), (2.0,), (1,), (0, 1), ("b",), (1,), ("h1",), (0,), (1.0,), (1,), (0,), (0.0,), (9,)
+        ),
         (m.TruthSlice(0, (0.0,)), m.TruthSlice(5, (1.5,))),
         4,
     ),

@@ -179,7 +179,7 @@ def test_round_trip_reproduces_the_published_trajectory(recorded: dict[str, Any]
         (SchemaEncoding.ROS2, MessageEncoding.CDR),
         (SchemaEncoding.JSONSchema, MessageEncoding.JSON),
     }
-    assert seen["topics"] == {i: "/" + keys.state("rt", node) for i, node in enumerate(feed.describe.ids)}
+    assert seen["topics"] == {i: "/" + key for i, key in enumerate(feed.state_keys)}
     # e = x − x* of the source set in force at that round (re-based at the change).
     change = feed.truths[1].round
     for k, i, xv, e in seen["e"]:
@@ -572,7 +572,7 @@ def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path,
     rng = np.random.default_rng(7)
     msgs: list[tuple[str, bytes]] = []
     for k in range(len(feed.x)):
-        batch = [(keys.state("eq", feed.describe.ids[i]), pl) for i, pl in feed.payloads(k)]
+        batch = [(feed.state_keys[i], pl) for i, pl in feed.payloads(k)]
         batch = [batch[j] for j in rng.permutation(len(batch))]
         # Each truth arrives amid the states of the round it applies from.
         for truth, at in ((first, 10), (second, 15)):
@@ -580,8 +580,8 @@ def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path,
                 batch.insert(at, (keys.truth("eq"), truth.encode()))
         msgs.extend(batch)
         if k == 10:
-            msgs.append((keys.state("eq", feed.describe.ids[4]), b"garbage"))
-            msgs.append((keys.state("eq", "not-a-node"), batch[0][1]))
+            msgs.append((feed.state_keys[4], b"garbage"))
+            msgs.append((keys.state("eq", "h0", "not-a-node"), batch[0][1]))
     # Swap neighbouring rounds' states, as two hosts' interleaving would.
     msgs[200], msgs[260] = msgs[260], msgs[200]
 
@@ -859,7 +859,6 @@ def test_far_ahead_states_are_taken_only_just_after_the_link_came_back(tmp_path:
 
     p = prepared(feed_scenario(n=3, duration=30.0, change=None))
     feed = reference_feed(p, "gap")
-    ids = feed.describe.ids
 
     def recorder_(name: str) -> Recorder:
         log = McapLog(tmp_path / f"{name}.mcap", "gap", "mcap")
@@ -868,7 +867,7 @@ def test_far_ahead_states_are_taken_only_just_after_the_link_came_back(tmp_path:
     def put(rec: Recorder, rounds: range, now: float) -> None:
         for k in rounds:
             for i, payload in feed.payloads(k):
-                rec.on_sample(keys.state("gap", ids[i]), payload, 1_000_000 + k, now)
+                rec.on_sample(feed.state_keys[i], payload, 1_000_000 + k, now)
 
     before, after = range(51), range(50 + AHEAD + 100, 50 + AHEAD + 200)
     for relinked, now in ((None, 10.0), (10.0, 10.0 + RESYNC_S / 2), (10.0, 10.0 + 2 * RESYNC_S)):
@@ -881,7 +880,7 @@ def test_far_ahead_states_are_taken_only_just_after_the_link_came_back(tmp_path:
         assert rec.rejected == ({} if bridged else {"far_ahead": 3 * len(after)})
         if bridged:  # the newest round is known again: a forgery far ahead of it is refused
             k = after[-1] + AHEAD + 1
-            rec.on_sample(keys.state("gap", ids[0]), wire.encode(wire.State(0, k, k * 0.01, 0.0)), 0, now)
+            rec.on_sample(feed.state_keys[0], wire.encode(wire.State(0, k, k * 0.01, 0.0)), 0, now)
             assert rec.rejected == {"far_ahead": 1}
         rec.log.close()
 
@@ -904,7 +903,6 @@ def test_a_flood_ahead_cannot_walk_a_window_anchored_to_the_orchestrators_round(
 
     p = prepared(feed_scenario(n=3, duration=40.0, change=None))
     feed = reference_feed(p, "fa")
-    ids = feed.describe.ids
     rec = Recorder(
         "fa",
         feed.describe,
@@ -914,7 +912,7 @@ def test_a_flood_ahead_cannot_walk_a_window_anchored_to_the_orchestrators_round(
     )
 
     def put(states: list[tuple[int, bytes]]) -> None:
-        keys_ = [keys.state("fa", ids[i]) for i, _ in states]
+        keys_ = [feed.state_keys[i] for i, _ in states]
         payloads = [d for _, d in states]
         if batched:
             rec.on_samples(keys_, payloads, 1, 0.0)
@@ -955,8 +953,7 @@ def test_recorder_heard_gives_each_agents_last_round_count_and_recent_states(
     last = len(feed.x) - 1
     assert last > HEARD
     for k in range(len(feed.x)):
-        ids = feed.describe.ids
-        msgs = [(keys.state("hr", ids[i]), pl) for i, pl in feed.payloads(k) if k <= 150 or i != 3]  # 3 stops
+        msgs = [(feed.state_keys[i], pl) for i, pl in feed.payloads(k) if k <= 150 or i != 3]  # 3 stops
         if batched:
             rec.on_samples([m for m, _ in msgs], [d for _, d in msgs], k, float(k))
         else:
@@ -988,7 +985,6 @@ def test_the_window_moves_on_at_the_runs_pace_while_the_orchestrator_is_silent(t
 
     p = prepared(feed_scenario(n=3, duration=200.0, change=None))
     feed = reference_feed(p, "pace")
-    ids = feed.describe.ids
     rec = Recorder(
         "pace",
         feed.describe,
@@ -1001,7 +997,7 @@ def test_the_window_moves_on_at_the_runs_pace_while_the_orchestrator_is_silent(t
         rec.on_sample(keys.ctrl("pace", "round"), json_.dumps({"round": k}).encode(), 1, now)
 
     def state(i: int, k: int, now: float) -> None:
-        rec.on_sample(keys.state("pace", ids[i]), wire.encode(wire.State(i, k, k * 0.01, 1.0)), 1, now)
+        rec.on_sample(feed.state_keys[i], wire.encode(wire.State(i, k, k * 0.01, 1.0)), 1, now)
 
     said(11, 0.0)
     said(211, 0.1)  # 2,000 rounds a second

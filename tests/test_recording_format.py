@@ -49,12 +49,11 @@ def record(
     log = McapLog(path, RUN, writer, part=part)
     log.message(keys.ctrl(RUN, "config"), 1, feed.describe.to_obj())
     rec = Recorder(RUN, feed.describe, log, LiveView(feed.describe, None, 0.1, 0.3))
-    ids = feed.describe.ids
     for k in rounds or range(len(feed.x)):
         if k == 4:
             for truth in feed.truths:
                 rec.on_sample(keys.truth(RUN), truth.encode(), 1, 0.0)
-        burst = [(keys.state(RUN, ids[i]), pl) for i, pl in feed.payloads(k)]
+        burst = [(feed.state_keys[i], pl) for i, pl in feed.payloads(k)]
         rec.on_samples([key for key, _ in burst], [pl for _, pl in burst], 1000 + k, k / 100)
         rec.tick(k / 100)
     if end:
@@ -79,7 +78,7 @@ def test_every_state_decodes_with_the_official_decoder_as_the_reader_reads_it(
             if schema.name == STATE_SCHEMA:
                 assert schema.encoding == SchemaEncoding.ROS2
                 assert channel.message_encoding == MessageEncoding.CDR
-                assert channel.topic == "/" + keys.state(RUN, feed.describe.ids[d.index])
+                assert channel.topic == "/" + feed.state_keys[d.index]
                 got.append((d.round, d.index, d.x, d.e, d.aux))
     rec = read_both_ways(path)
     decoded = np.array(got).T  # in file order, as the reader's columns
@@ -137,7 +136,7 @@ def test_a_recording_of_the_old_json_layout_reads(tmp_path: Path, feed: Feed) ->
         truth = w.register_channel("/" + keys.truth(RUN), MessageEncoding.JSON, truth_sid)
         w.add_message(truth, 2, json.dumps(feed.truths[0].to_obj()).encode(), 2)
         chans = [
-            w.register_channel("/" + keys.state(RUN, node), MessageEncoding.JSON, state_sid) for node in ids
+            w.register_channel(f"/dbmc/{RUN}/state/{node}", MessageEncoding.JSON, state_sid) for node in ids
         ]
         for k in range(len(feed.x)):
             for i, x in enumerate(feed.x[k].tolist()):
@@ -171,4 +170,4 @@ def test_reruns_mcap_loader_decodes_the_states(tmp_path: Path, feed: Feed) -> No
     )
     assert stats.returncode == 0, stats.stderr
     assert "dbmc.msg.State:message" in stats.stdout
-    assert f"/dbmc/{RUN}/state/{feed.describe.ids[0]}" in stats.stdout
+    assert "/" + feed.state_keys[0] in stats.stdout

@@ -21,6 +21,7 @@ from orchestrator.regions import parse_region, regions
 from recorder.feed import Feed, reference_feed
 from recorder.ingest import Recorder
 from recorder.mcaplog import McapLog
+from recorder.region import agents_of
 from recorder.stream import LiveView
 from tests.helpers import feed_scenario, prepared, read_both_ways
 
@@ -31,23 +32,23 @@ HOSTS = {"h0": list(range(0, 12, 2)), "h1": list(range(1, 12, 2))}
 
 @pytest.fixture(scope="module")
 def feed() -> Feed:
-    return reference_feed(prepared(feed_scenario(n=12, duration=0.5, change=0.25)), RUN)
+    return reference_feed(prepared(feed_scenario(n=12, duration=0.5, change=0.25)), RUN, HOSTS)
 
 
 def record(path: Path, feed: Feed, hosts: tuple[str, ...] | None, last: int | None = None) -> Path:
     """``feed`` through a recorder's ingest into ``path``: every node's states,
     or (``hosts``) a region's, then ctrl/stop; up to round ``last`` only, the
     file closed as a killed recorder leaves it."""
-    mine = None if hosts is None else (hosts, sorted(i for h in hosts for i in HOSTS[h]))
+    mine = None if hosts is None else (hosts, agents_of(feed.describe, hosts))
     region = {} if hosts is None else {"region": "+".join(hosts), "hosts": hosts}
     log = McapLog(path, RUN, "mcap", **region)
     log.message(keys.ctrl(RUN, "config"), 1, feed.describe.to_obj())
     rec = Recorder(RUN, feed.describe, log, LiveView(feed.describe, None, 0.1, 0.3), region=mine)
     for truth in feed.truths:
         rec.on_sample(keys.truth(RUN), truth.encode(), 1, 0.0)
-    ids, take = feed.describe.ids, None if mine is None else set(mine[1])
+    take = None if mine is None else set(mine[1])
     for k in range(len(feed.x) if last is None else last + 1):
-        burst = [(keys.state(RUN, ids[i]), pl) for i, pl in feed.payloads(k) if take is None or i in take]
+        burst = [(feed.state_keys[i], pl) for i, pl in feed.payloads(k) if take is None or i in take]
         rec.on_samples([key for key, _ in burst], [pl for _, pl in burst], 1000 + k, k / 100)
     if last is not None:
         log.close()

@@ -129,7 +129,7 @@ def test_a_secure_run_refuses_outsiders_and_keeps_a_host_to_its_own_keys(
         while proc.poll() is None:
             for i, node in enumerate(h1_agents, start=6):
                 for k in range(1, 200, 20):
-                    rogue.put(keys.state("sec", node), wire.encode(wire.State(i, k, k * 0.01, -50.0)))
+                    rogue.put(keys.state("sec", "h1", node), wire.encode(wire.State(i, k, k * 0.01, -50.0)))
             rogue.put(keys.ctrl("sec", "stop"), Stop("forged", 0).encode())
             forged += 1
             time.sleep(0.05)
@@ -223,7 +223,7 @@ def test_a_flood_of_states_that_cannot_belong_to_the_run_is_refused_and_bounded(
     rng = np.random.default_rng(1)
     try:
         pub.wait_recorder(30)
-        key = keys.state("fl", feed.describe.ids[3])
+        key = feed.state_keys[3]
         for j in range(3000):
             session.put(key, wire.encode(wire.State(3, 10**9 + j, 1.0, 0.0)), **net.RELIABLE_PUT)
         for _ in range(20):
@@ -326,8 +326,8 @@ def test_each_router_of_a_secure_mesh_keeps_a_host_to_its_own_keys(tmp_path: Pat
                 with net.open_client(where, 10, secure=security.of(d, "h0")) as h0:
                     end = time.monotonic() + 3  # h0's own puts through the other router: the routers' link
                     while not any(g.startswith(where) for g in got) and time.monotonic() < end:
-                        h0.put(keys.state("m", "n1"), f"{where} forged")
-                        h0.put(keys.state("m", "n0"), f"{where} own")
+                        h0.put(keys.state("m", "h1", "n1"), f"{where} forged")
+                        h0.put(keys.state("m", "h0", "n0"), f"{where} own")
                         time.sleep(0.05)
         return got
 

@@ -29,6 +29,7 @@ from tests.helpers import (
     launch_json,
     prepared,
     reference_of,
+    swarm_state_keys,
     total,
     wait_hosts,
     write,
@@ -218,17 +219,16 @@ def test_two_swarms_on_one_router_never_see_each_other(
     assert np.max(np.abs(a - b)) > 1e-3  # the two runs really differ
 
 
-def inject(session: zenoh.Session, run: str, ids: tuple[str, ...]) -> None:
+def inject(session: zenoh.Session, run: str, state_keys: list[str]) -> None:
     """On every node's key: garbage, NaN, a node index that disagrees with the
     key, a round far out of sequence; and a well-formed state from a node that
     does not exist."""
-    for index, node in enumerate(ids):
-        key = keys.state(run, node)
+    for index, key in enumerate(state_keys):
         session.put(key, b"not a state message")
         session.put(key, wire.encode(wire.State(index, 3, 0.03, math.nan)))
         session.put(key, wire.encode(wire.State(index + 1, 3, 0.03, 1.0)))
         session.put(key, wire.encode(wire.State(index, 10**6, 1e4, 1.0)))
-    session.put(keys.state(run, "ghost"), wire.encode(wire.State(0, 3, 0.03, 1.0)))
+    session.put(keys.state(run, "h0", "ghost"), wire.encode(wire.State(0, 3, 0.03, 1.0)))
     # Digests the orchestrator must not believe: garbage, one claiming another
     # host, one from a host that does not exist, one out of sequence.
     digest = keys.host(run, "h0", "digest")
@@ -253,7 +253,7 @@ def test_malformed_and_foreign_messages_are_dropped_and_counted(
         duration=3.0,
         timeline=SOURCE_CHANGE,
     )
-    ids = prepared(sc).topo.ids
+    state_keys = swarm_state_keys(prepared(sc), "inj", 2)
     npz = tmp_path / "swarm.npz"
     args = ["--json", "--connect", swarm_router, "--run-id", "inj", "--procs", "2", "--out", str(npz)]
     args += ["--on-host-failure", "stop"]  # a run that can see no fault: followed from the digests
@@ -262,7 +262,7 @@ def test_malformed_and_foreign_messages_are_dropped_and_counted(
         wait_hosts(session, "inj", 2, proc)
         injected = 0
         while proc.poll() is None:
-            inject(session, "inj", ids)
+            inject(session, "inj", state_keys)
             injected += 1
             time.sleep(0.05)
     _, out, err = finish(proc)
