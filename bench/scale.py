@@ -20,7 +20,8 @@ one MCAP file holds) the recorded run has one recorder per router
   ``agent_rounds_per_s`` = n / ``round_s``; ``tax``: the recorded run's
   round against the unrecorded one's, minus 1; ``vs_one_router``: the
   unrecorded run's round against a third run's, the same (unrecorded)
-  with both hosts in A on router A: what the line of routers costs;
+  with both hosts in A on router A: what the line of routers costs (up to
+  ``ONE_ROUTER_MAX`` nodes, else null);
 - bytes per state on each link, each way (``A>B`` ...: the veth counters of
   the recorded run, TCP/IP and start-up included, over the states published);
 - ``peak_mb_host``: the larger host's peak RSS (its stats);
@@ -104,8 +105,10 @@ class Peaks:
                     self.mb[role] = max(self.mb[role], int(line.split()[1]) / 1024)
 
 
-#: Both hosts in namespace A, on router A: the same run through one router.
+#: Both hosts in namespace A, on router A: the same run through one router
+#: (up to ``ONE_ROUTER_MAX`` nodes: past that the run costs minutes).
 ONE_ROUTER = {"h0": "A", "h1": "A"}
+ONE_ROUTER_MAX = 32_000
 
 
 def one(
@@ -158,7 +161,7 @@ def measure(m: netns.Mesh, n: int, rounds: int, tmp: Path) -> dict[str, Any]:
     for part in tmp.glob(f"{n}*.mcap"):
         part.unlink()
     bare = one(m, n, rounds, None, f"scale{n}b")
-    single = one(m, n, rounds, None, f"scale{n}o", ONE_ROUTER)
+    single = one(m, n, rounds, None, f"scale{n}o", ONE_ROUTER) if n <= ONE_ROUTER_MAX else None
     round_s = rec["run_s"] / rec["rounds"]
     bare_s = bare["run_s"] / bare["rounds"]
     return {
@@ -169,7 +172,7 @@ def measure(m: netns.Mesh, n: int, rounds: int, tmp: Path) -> dict[str, Any]:
         "round_s": round_s,
         "agent_rounds_per_s": n / round_s,
         "tax": round_s / bare_s - 1,
-        "vs_one_router": bare_s / (single["run_s"] / single["rounds"]),
+        "vs_one_router": None if single is None else bare_s / (single["run_s"] / single["rounds"]),
         **{f"B/state {k}": v for k, v in rec["links"].items()},
         "peak_mb_host": rec["peak_mb_host"],
         "peak_mb_recorder": rec["peak_mb_recorder"],
@@ -242,6 +245,7 @@ def main(*argv: str) -> None:
                 stopped = f"n={n} stopped: {str(exc)[:300]} (MemAvailable now {available_mb():,.0f} MB)"
                 say(f"  {stopped}")
                 break
-            say("  | " + " | ".join(f.format(rows[-1][h]) for h, f in HEAD) + " |", flush=True)
+            cells = ("–" if rows[-1][h] is None else f.format(rows[-1][h]) for h, f in HEAD)
+            say("  | " + " | ".join(cells) + " |", flush=True)
     if as_json:
         print(json.dumps({"rows": rows, **({"stopped": stopped} if stopped else {})}))
