@@ -8,9 +8,10 @@ recorder and router A in A, agent host h0 in B on router B, h1 in C on router
 C. Each size runs three times on the same mesh (after a discarded warm-up
 run): recorded, then with ``--no-record``, then ``--no-record`` through one
 router (both hosts in A), ``R`` rounds each (default
-``rounds_for``); past ``dbmc_io.layout.MAX_STATE_CHANNELS`` nodes (more than
-one MCAP file holds) the recorded run has one recorder per router
-(``--recorders per-router``: h0's region on B, h1's on C). Per size:
+``rounds_for``); the recorded run has one recorder per router
+(``--recorders per-router``: h0's region on B, h1's on C; one recorder in A
+taking every state across the line stalled the 32,000-agent run, and past
+``dbmc_io.layout.MAX_STATE_CHANNELS`` nodes one file cannot hold them). Per size:
 
 - ``startup_s``: the swarm's start-up, from the run's session opening to
   ``ctrl/start`` (the hosts joined, their slices fetched, everything
@@ -18,7 +19,10 @@ one MCAP file holds) the recorded run has one recorder per router
   run; ``prep_s``: before it, the scenario prepared (graph, truth);
 - ``round_s``: wall per round of the recorded run (``run_s`` / rounds),
   ``agent_rounds_per_s`` = n / ``round_s``; ``tax``: the recorded run's
-  round against the unrecorded one's, minus 1; ``vs_one_router``: the
+  round against the unrecorded one's, minus 1 (both followed by the
+  orchestrator from the hosts' digests: unrecorded with ``--on-host-failure
+  stop``, since an unrecorded run's orchestrator otherwise takes every state
+  itself, which made the recorded runs the faster ones); ``vs_one_router``: the
   unrecorded run's round against a third run's, the same (unrecorded)
   with both hosts in A on router A: what the line of routers costs (up to
   ``ONE_ROUTER_MAX`` nodes, else null);
@@ -46,7 +50,6 @@ from pathlib import Path
 from typing import Any
 
 from bench._size import size
-from dbmc_io import layout
 from tests import netns
 
 SIZES = size((500, 2000, 8000, 32000, 100000), (100,))
@@ -120,9 +123,11 @@ def one(
         *("--set", f"graph.n={n}", "--set", f"graph.width={4.0 * n / 500}", "--set", "graph.max_tries=1000"),
         *("--set", "links.delay=1", "--dt", str(DT), "--duration", str(rounds * DT)),
         *("--startup-timeout", "1500"),
-        *(("--record", str(record)) if record is not None else ("--no-record",)),
+        # Unrecorded, the orchestrator follows the digests as in a recorded run
+        # (--on-host-failure stop): else it takes every state itself.
+        *(("--record", str(record)) if record is not None else ("--no-record", "--on-host-failure", "stop")),
     ]
-    if record is not None and n > layout.MAX_STATE_CHANNELS:  # one file cannot hold them: one per router
+    if record is not None:  # one recorder per router: no state crosses a router link to reach one
         flags += [
             "--recorders",
             "per-router",

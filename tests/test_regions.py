@@ -120,3 +120,13 @@ def test_region_options() -> None:
         regions([("tcp/a:1", ("h7",))], hosts)
     with pytest.raises(DbmcError, match="two regions"):
         regions([("tcp/a:1", ("h1",)), ("tcp/b:1", ("h1",))], hosts)
+
+
+def test_a_regions_agents_are_the_nodes_the_description_puts_on_its_hosts(feed: Feed) -> None:
+    """``dbmc record --hosts``: its agents from the run description, and a
+    host the run does not have refused naming the run's hosts."""
+    assert agents_of(feed.describe, ("h1",)) == HOSTS["h1"]
+    assert agents_of(feed.describe, ("h0", "h1")) == list(range(12))
+    assert feed.state_keys[3] == keys.state(RUN, "h1", feed.describe.ids[3])
+    with pytest.raises(DbmcError, match="run 'reg' has no host h7; its hosts: h0, h1"):
+        agents_of(feed.describe, ("h0", "h7"))
