@@ -197,6 +197,8 @@ class Agents(Message):
         for name in ("sender_index", "sender_host"):
             if len(getattr(self, name)) != len(self.senders):
                 raise MessageError(join(path, name), f"not one per sender ({len(self.senders)})")
+        if not all(h.isidentifier() for h in set(self.sender_host)):
+            raise MessageError(join(path, "sender_host"), "not host ids (h0, h1, ...): state keys name them")
         if links and max(self.column) >= len(self.senders):
             raise MessageError(join(path, "column"), f"names a sender past the {len(self.senders)} there are")
 

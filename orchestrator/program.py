@@ -30,7 +30,7 @@ from dbmc.errors import DbmcError
 from dbmc.scenario import Prepared
 from dbmc_io import layout, scenario_args
 from orchestrator import regions
-from orchestrator.swarm import Options, Outcome, Swarm
+from orchestrator.swarm import STALL_ROUNDS, STALL_TIMEOUT_S, Options, Outcome, Swarm
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,6 +44,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--clock", choices=("lockstep", "realtime"), help="run.clock")
     s.add_argument("--speed", type=float, help="realtime: sim seconds per wall second (run.speed)")
     net.add_timeout_argument(s, "--startup-timeout", 60.0, "the recorder and for every agent's token")
+    net.add_timeout_argument(
+        s,
+        "--stall-timeout",
+        STALL_TIMEOUT_S,
+        f"a lockstep round (or {STALL_ROUNDS} times the slowest so far), every host alive, "
+        "before the run fails as stuck",
+    )
     s.add_argument(
         "--external-hosts",
         action="store_true",
@@ -203,6 +210,7 @@ def launch(args: argparse.Namespace, p: Prepared) -> tuple[Outcome, Path | None]
         listen=args.listen,
         secure=args.secure,
         startup_timeout=args.startup_timeout,
+        stall_timeout=args.stall_timeout,
         external_hosts=args.external_hosts,
         record=record,
         recorder_args=recorder_command(args),

@@ -80,6 +80,14 @@ CHECK_S = 0.1
 #: Once every host has sent its stats, rounds still missing after this long
 #: are lost for good.
 STALL_S = 5.0
+#: A lockstep run with every host alive that completes no round for this
+#: long (``--stall-timeout``), or for ``STALL_ROUNDS`` times its slowest
+#: round so far if that is longer, waits for states that will never come
+#: (lost on a link between routers that closed, docs/scale.md): it fails,
+#: naming the round, instead of waiting for ever. Not while the router is
+#: away or a host rejoins.
+STALL_TIMEOUT_S = 120.0
+STALL_ROUNDS = 20
 
 
 @dataclass
@@ -102,6 +110,7 @@ class Options:
     on_host_failure: str = "continue"  # continue: a dead host's agents are killed; stop: the run fails
     band: float | None = None  # a settle band the summary measures besides the default ones
     restart_hosts: bool = False  # a host we started that died is started again with --rejoin
+    stall_timeout: float = STALL_TIMEOUT_S  # a lockstep run stuck this long with every host alive fails
     # The recorded rounds' states are wanted (--out, --plot): followed from
     # digests with our recorder, read back from the recording after the run.
     states: bool = True
@@ -130,7 +139,6 @@ def truth_messages(p: Prepared, traj: Trajectory) -> list[TruthMessage]:
     sets = [(0, tuple(p.truth.sources))]
     sets += [(e.round, tuple(e.sources)) for e in p.events if e.sources is not None]
     return [runconfig.truth_message(k, p.scenario.run.dt, src, traj.truth_for(src)) for k, src in sets]
-
 
 
 class Swarm:
@@ -269,7 +277,11 @@ class Swarm:
             reported = all(h in roster.stats or h in roster.failures for h in roster.hosts)
             try:
                 result = recording.with_states(
-                    result, self.p, self.timeline.schedule, self.opts.record, roster.published(self.follow),
+                    result,
+                    self.p,
+                    self.timeline.schedule,
+                    self.opts.record,
+                    roster.published(self.follow),
                     reported,
                 )
             except SwarmFailed as exc:
@@ -302,6 +314,7 @@ class Swarm:
         col, rounds, progress = self.collector, self.p.rounds, self.opts.progress
         last_check = 0.0
         progressed = time.monotonic()
+        slowest = 0.0  # the longest wait for a round so far
         self.rejoins.following = True
         while not col.done:
             before = col.next
@@ -309,6 +322,7 @@ class Swarm:
                 time.sleep(POLL_S)
             now = time.monotonic()
             if col.next != before:
+                slowest = max(slowest, (now - progressed) / (col.next - before))
                 progressed = now
             if now - last_check > CHECK_S:
                 last_check = now
@@ -322,6 +336,7 @@ class Swarm:
                     skip = set(self.roster.failures) | set(self.roster.lost)
                     self.timeline.take(self.follow.refetch(now, progressed, skip))
                 self._check_stalled(now - progressed)
+                self._check_stuck(now - progressed, slowest)
                 if progress is not None:
                     progress(col.next, rounds + 1)
         self.rejoins.following = False
@@ -343,6 +358,28 @@ class Swarm:
         raise SwarmFailed(
             f"every agent host finished, but {col.missing(list(self.p.topo.ids))}; "
             f"collector dropped {dict(col.dropped)}; stats from {sorted(self.roster.stats)}"
+        )
+
+    def _check_stuck(self, idle: float, slowest: float) -> None:
+        """Fail a lockstep run that completed no round for the stall timeout
+        (or ``STALL_ROUNDS`` of its slowest rounds) while every host is alive."""
+        limit = max(self.opts.stall_timeout, STALL_ROUNDS * slowest)
+        if (
+            idle < limit
+            or self.p.scenario.run.clock != "lockstep"
+            or self.router.away
+            or self.rejoins.rejoining
+        ):
+            return
+        roster = self.roster
+        if roster.finished() or not all(h in roster.alive for h in roster.live()):
+            return  # _check_stalled's case, or a host's death being settled
+        col = self.collector
+        raise SwarmFailed(
+            f"no round completed for {idle:.0f} s with every agent host alive "
+            f"({col.missing(list(self.p.topo.ids))}; {self.p.rounds} rounds): the lockstep hosts wait for "
+            f"states that will not come (lost on a link that closed, e.g. between two routers: "
+            f"docs/scale.md); --stall-timeout S waits longer (now {self.opts.stall_timeout:g} s)"
         )
 
     def _collect_stats(self, timeout: float) -> None:

@@ -48,6 +48,11 @@ def name(hosts: Sequence[str]) -> str:
 
 def agents_of(describe: RunDescription, hosts: Sequence[str]) -> list[int]:
     """The node indices of ``hosts``' agents, as the run's description says."""
+    if not describe.hosts:
+        raise DbmcError(
+            f"--hosts: run {describe.run!r} names no hosts in its description (a dbmc of before "
+            f"2026-12-18, whose states are not keyed by host): record it with one recorder, without --hosts"
+        )
     unknown = [h for h in hosts if h not in describe.hosts]
     if unknown:
         raise DbmcError(

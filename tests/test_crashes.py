@@ -380,3 +380,31 @@ def test_recorder_stalled_optional_notes_the_states_lost(
     recorded, published, lost = int(m[1]), int(m[2]), int(m[3])
     assert lost == published - recorded and doc["published"] == published
     check_recording_after_stall(out, recorded, published)
+
+
+def test_a_lockstep_run_stuck_with_every_host_alive_fails_naming_the_host_behind(
+    tmp_path: Path, swarm_procs: list, swarm_rounds: Watch
+) -> None:
+    """Host h1 SIGSTOPped at round 100: its link and token stay up until
+    Zenoh's lease runs out (10 s), so it is not dead yet, and h0 waits for
+    its states. With ``--stall-timeout 2`` the run fails as stuck within
+    seconds, naming the host whose round is missing, instead of waiting."""
+    ep = listen()
+    scenario = str(write(tmp_path, "lockstep", 20.0))
+    args = ["--run-id", "stuck", "--listen", ep, "--no-record", "--on-host-failure", "stop", "--json"]
+    p = launch(swarm_procs, scenario, *args, "--stall-timeout", "2")
+    r = swarm_rounds(ep, "stuck")
+    r.wait(100, proc=p)
+    (h1,) = spawned(p, "agent", "h1")
+    h1.send_signal(signal.SIGSTOP)
+    stopped = time.monotonic()
+    try:
+        stdout, err = p.communicate(timeout=120)
+    finally:
+        if h1.is_running():
+            h1.send_signal(signal.SIGCONT)
+    assert p.returncode == 1, err.decode()[-2000:]
+    error = json.loads(stdout)["error"]
+    assert "no round completed for" in error and "every agent host alive" in error, error
+    assert "arrived from host(s) h1" in error and "--stall-timeout" in error, error
+    assert time.monotonic() - stopped < 60

@@ -287,6 +287,8 @@ def test_nested_fields_are_named_by_their_path() -> None:
     assert raises_on(m.HostSlice, json.dumps({**obj, "agents": past}).encode()).field == "agents.column"
     ptr = dataclasses.replace(columns, indptr=(1, 1)).to_obj()
     assert raises_on(m.HostSlice, json.dumps({**obj, "agents": ptr}).encode()).field == "agents.indptr"
+    key = dataclasses.replace(columns, sender_host=("h1/*",)).to_obj()  # no host id: a key wildcard
+    assert raises_on(m.HostSlice, json.dumps({**obj, "agents": key}).encode()).field == "agents.sender_host"
     obj["agents"] = {**obj["agents"], "x0": "not base64!"}
     assert raises_on(m.HostSlice, json.dumps(obj).encode()).field == "agents.x0"
     obj = example(m.RunDescription)

@@ -7,6 +7,7 @@ The runs across the three-router line are in tests/test_mesh.py."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -130,3 +131,6 @@ def test_a_regions_agents_are_the_nodes_the_description_puts_on_its_hosts(feed: 
     assert feed.state_keys[3] == keys.state(RUN, "h1", feed.describe.ids[3])
     with pytest.raises(DbmcError, match="run 'reg' has no host h7; its hosts: h0, h1"):
         agents_of(feed.describe, ("h0", "h7"))
+    old = dataclasses.replace(feed.describe, hosts=(), host=())  # a description of before 2026-12-18
+    with pytest.raises(DbmcError, match="names no hosts in its description"):
+        agents_of(old, ("h0",))
