@@ -803,7 +803,7 @@ def test_foxglove_client_receives_live_states(
         pub.wait_recorder(30)
         bg = Background(pub, feed, round_period=0.01)
         with connect(f"ws://127.0.0.1:{port}", subprotocols=[SDK_WS], open_timeout=10) as ws:
-            want = (f"/dbmc/{run}/state/{feed.describe.ids[3]}", f"/dbmc/{run}/recorder/errors")
+            want = ("/" + feed.state_keys[3], f"/dbmc/{run}/recorder/errors")
             got: dict[int, list[dict[str, Any]]] = {0: [], 1: []}
             subscribed: set[str] = set()
             notes: list[str] = []  # the server's status messages, for a failure's message
