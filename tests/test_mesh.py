@@ -234,11 +234,11 @@ def test_compose_files_pass_composes_own_check(name: str, profiles: list[str | N
             assert "tls/192.0.2.1:7447" in services["router-second"]["command"]
 
 
-#: A host slice small enough to read (one agent, one incoming link).
 #: ``Agents``' columns, in order: one agent and its one incoming link.
 ONE_AGENT = (
     ("a",), (0,), (2.0,), (1,), (0, 1), ("b",), (1,), ("h1",), (0,), (1.0,), (1,), (0,), (0.0,), (9,)
 )  # fmt: skip
+#: A host slice small enough to read (one agent, one incoming link).
 SLICE = HostSlice.decode(
     json.dumps(
         {
