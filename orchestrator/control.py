@@ -121,9 +121,9 @@ class ControlPlane:
 
     def _declare(self, s: zenoh.Session) -> list[Any]:
         run, p, follow = self.run, self.p, self.follow
-        agents = {h: hp.agents for h, hp in self.roster.hosts.items()}
-        self.host_of = runconfig.host_of(agents, p.topo.n)
-        self.describe = runconfig.describe(p, run, agents).encode()
+        described = runconfig.describe(p, run, {h: hp.agents for h, hp in self.roster.hosts.items()})
+        self.host_of = described.host_of()  # each node's host, as every reader of the description has it
+        self.describe = described.encode()
         restarts = runconfig.restart_states(p)
         rows = follow.truth_rows(p.faults)
         self.slices = {
