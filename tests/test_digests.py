@@ -64,8 +64,9 @@ def host_digests(p: scenario.Prepared, groups: list[np.ndarray], burst: int) -> 
     truths = truth_messages(p, traj)
     xs = every_round(p)
     out: dict[str, list[bytes]] = {}
+    host_of = hosts_of(p, groups)
     for h, g in enumerate(groups):
-        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, host_of=hosts_of(p, groups))
+        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, host_of=host_of)
         dg = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
         msgs = out[f"h{h}"] = []
         for k in range(p.rounds + 1):
@@ -217,9 +218,10 @@ def test_digests_under_scheduled_faults_are_the_state_path_bit_for_bit() -> None
     )
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, True)
     truths = truth_messages(p, traj)
+    host_of = hosts_of(p, groups)
     for h, g in enumerate(groups):
         sl = runconfig.host_slice(
-            p, "t", g.tolist(), truths, traj.stride, rows=slices(rows, g), host_of=hosts_of(p, groups)
+            p, "t", g.tolist(), truths, traj.stride, rows=slices(rows, g), host_of=host_of
         )
         dg = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
         for k in range(p.rounds + 1):
@@ -249,8 +251,9 @@ def test_a_lost_digest_is_asked_for_again_and_nothing_is_lost() -> None:
     xs = every_round(p)
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, trajectory(p), p.rounds, True)
     diggers = []
+    host_of = hosts_of(p, groups)
     for h, g in enumerate(groups):
-        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, host_of=hosts_of(p, groups))
+        sl = runconfig.host_slice(p, "t", g.tolist(), truths, traj.stride, host_of=host_of)
         diggers.append(Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}"))
     lost = 0
     for k in range(p.rounds + 1):
@@ -318,6 +321,7 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
     )
     col = DigestCollector({f"h{h}": g for h, g in enumerate(groups)}, traj, p.rounds, False)
     diggers = {}
+    host_of = hosts_of(p, groups)
     for h, g in enumerate(groups):
         sl = runconfig.host_slice(
             p,
@@ -326,7 +330,7 @@ def test_a_hosts_death_rewinds_refills_and_retires_bit_for_bit() -> None:
             truth_messages(p, traj),
             0,
             rows=slices(before, g),
-            host_of=hosts_of(p, groups),
+            host_of=host_of,
         )
         diggers[f"h{h}"] = Digester(HostConfig.from_slice(HostSlice.decode(sl.encode())), f"h{h}")
 
