@@ -21,9 +21,11 @@ from tests.helpers import HOST_DEATH, Rounds, assert_same_run, dbmc, finish, inf
 pytestmark = pytest.mark.swarm
 
 RUN = "gradients"
-#: HOST_DEATH (30 agents) with delay 2: the rejoin (seconds) comes well before the last round.
+#: HOST_DEATH (30 agents) with delay 2, 12,000 rounds: the rejoin (seconds) comes well before the
+#: last round. Not held (``helpers.hold``: a held run's digests come twice); at 6,000 rounds a bis
+#: swarm once ended before its restarted host was back (fresh-clone CI, 2026-12-18).
 SCENARIO = (
-    HOST_DEATH.replace("duration = 25.0", "duration = 60.0")
+    HOST_DEATH.replace("duration = 25.0", "duration = 120.0")
     .replace('"death"', f'"{RUN}"')
     .replace("delay = 1", "delay = 2")
 )
