@@ -87,6 +87,13 @@ def finish(proc: subprocess.Popen[bytes], timeout: float = 240.0) -> tuple[int, 
     return proc.returncode, out.decode(), err.decode()
 
 
+def ended_with(proc: subprocess.Popen[bytes]) -> str:
+    """What an ended run said: its exit code and the end of its stderr."""
+    _, err = proc.communicate(timeout=10)
+    tail = (err or b"").decode(errors="replace").strip()[-2000:]
+    return f"exit {proc.returncode}; stderr: {tail or '(empty)'}"
+
+
 def launch_json(procs: list[subprocess.Popen[bytes]], *args: str) -> dict[str, Any]:
     """Run ``dbmc launch --json ARGS`` to its end and return its document (the run must be done)."""
     code, out, err = finish(launch(procs, "--json", *args))
@@ -227,8 +234,8 @@ class Rounds:
         deadline = time.monotonic() + timeout
         with self.changed:
             while self.newest < k:
-                ended = proc is not None and proc.poll() is not None
-                assert not ended, f"the run ended before round {k} (at {self.newest})"
+                if proc is not None and proc.poll() is not None:
+                    raise AssertionError(f"the run ended before round {k} (at {self.newest}): {ended_with(proc)}")
                 left = deadline - time.monotonic()
                 assert left > 0, f"round {k} not reached (at {self.newest})"
                 self.changed.wait(min(left, 0.5))  # wakes to look at proc too
