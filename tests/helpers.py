@@ -235,7 +235,8 @@ class Rounds:
         with self.changed:
             while self.newest < k:
                 if proc is not None and proc.poll() is not None:
-                    raise AssertionError(f"the run ended before round {k} (at {self.newest}): {ended_with(proc)}")
+                    said = ended_with(proc)
+                    raise AssertionError(f"the run ended before round {k} (at {self.newest}): {said}")
                 left = deadline - time.monotonic()
                 assert left > 0, f"round {k} not reached (at {self.newest})"
                 self.changed.wait(min(left, 0.5))  # wakes to look at proc too
