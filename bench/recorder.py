@@ -3,6 +3,9 @@ repetitions, medians; ``python -m bench recorder --json`` prints one JSON object
 
 - ``floor_mcap_msgs``: the bare ``mcap`` (pure-Python) writer writing the
   recorder's very messages (same CDR bytes, channels, chunk size, zstd) from memory;
+- ``writer_msgs``: states per second ``recorder.mcaplog.McapLog.states``
+  writes from memory with each writer (``numpy``, ``foxglove``, ``mcap``), a
+  round a call; ``numpy_vs_foxglove_writer`` the first over the second;
 - ``ceiling_zenoh_msgs``: a bare zenoh-python subscriber process counting
   what one publisher process sends through the same router (the recorder's
   queue and socket buffer): the receive-only limit;
@@ -54,8 +57,9 @@ from dbmc import keys, scenario
 from dbmc_io import reader
 from dbmc_io.layout import CDR_LE, STATE_DTYPE, STATE_MSG, STATE_SCHEMA
 from recorder.feed import Feed, Publisher, publish_feed, reference_feed
-from recorder.mcaplog import CHUNK_SIZE
+from recorder.mcaplog import CHUNK_SIZE, McapLog
 from recorder.record import QUEUE, RCVBUF
+from recorder.writer import WRITERS
 
 ROUNDS = size(400, 20)  # 500 nodes x 401 rounds = 200,500 state messages
 REPEAT = size(3, 1)
@@ -89,14 +93,29 @@ def floor(feed: Feed, path: Path, msgs: list[tuple[int, bytes, int]]) -> float:
         w.start()
         sid = w.register_schema(STATE_SCHEMA, SchemaEncoding.ROS2, STATE_MSG.encode())
         ch = [
-            w.register_channel(f"/dbmc/bench/state/{i}", MessageEncoding.CDR, sid)
-            for i in feed.describe.ids
+            w.register_channel(f"/dbmc/bench/state/{i}", MessageEncoding.CDR, sid) for i in feed.describe.ids
         ]
         base = time.time_ns()
         for j, (i, data, pub) in enumerate(msgs):
             w.add_message(ch[i], base + j, data, pub)
         w.finish()
         return len(msgs) / (time.perf_counter() - t0)
+
+
+def writer_rate(feed: Feed, path: Path, writer: str) -> float:
+    """States per wall second ``McapLog.states`` writes with ``writer``, a
+    round (every node's state) a call, as the recorder hands it a burst."""
+    n, rounds = len(feed.describe.ids), len(feed.x)
+    state_keys = list(feed.state_keys)
+    index = np.arange(n)
+    zeros = np.zeros(n, dtype=np.int64)
+    log = McapLog(path, "bench", writer)
+    t0 = time.perf_counter()
+    for k in range(rounds):
+        ks = np.full(n, k)
+        log.states(state_keys, index, 1_000 + k, ks, ks * feed.dt, feed.x[k], zeros, feed.x[k], zeros * 0.0)
+    log.finish({})
+    return n * rounds / (time.perf_counter() - t0)
 
 
 def readback(path: Path) -> dict[str, float]:
@@ -175,6 +194,7 @@ def recorder_run(feed: Feed, run: str, tmp: Path) -> dict[str, Any]:
     """The recorder (MCAP + .rrd) against a publisher sending as fast as Zenoh takes them."""
     out = tmp / f"{run}.mcap"
     rrd = tmp / f"{run}.rrd"
+
     def cmd(ep: str) -> list[str]:
         return ["recorder", "--connect", ep, "--run", run, "--out", str(out), "--rrd", str(rrd)]
 
@@ -241,10 +261,13 @@ def measure() -> dict[str, Any]:
     feed = reference_feed(p, "bench")
     msgs = payloads(feed)
     floors, ceilings, recs, with_, without = [], [], [], [], []
+    writes: dict[str, list[float]] = {w: [] for w in WRITERS}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for rep in range(REPEAT):  # interleaved, so each sees the same machine load
             floors.append(floor(feed, tmp / "floor.mcap", msgs))
+            for w in WRITERS:
+                writes[w].append(writer_rate(feed, tmp / f"writer-{w}.mcap", w))
             ceilings.append(ceiling_run(feed, f"c{rep}"))
             recs.append(recorder_run(feed, f"r{rep}", tmp))
             with_.append(swarm_run(tmp, SWARM_ROUNDS, record=True))
@@ -261,6 +284,8 @@ def measure() -> dict[str, Any]:
         "floor_mcap_msgs": fl,
         "ceiling_zenoh_msgs": ce,
         "recorder_msgs": rm,
+        "writer_msgs": {w: median(v) for w, v in writes.items()},
+        "numpy_vs_foxglove_writer": median(writes["numpy"]) / median(writes["foxglove"]),
         "recorder_vs_floor": rm / fl,
         "recorder_vs_ceiling": rm / ce,
         "readback_states_per_s": median([r["readback"]["states_per_s"] for r in recs]),

@@ -23,10 +23,10 @@ adds ``/dbmc/<run>/recorder/{topology,errors,rejected}`` and, at a proper
 finish, ``recorder/rounds``.
 
 Times: log time = receive time (ns since the Unix epoch, wall clock);
-publish time: with the ``mcap`` writer the sender's sim time in ns (a
-state's ``t``; a JSON message's ``t`` field when it has one, else the
-receive time); foxglove-sdk's writer (the default) takes none and writes the
-log time (see ``recorder.writer``). The sim time is always in the message.
+publish time: with the ``numpy`` (the default) and ``mcap`` writers the
+sender's sim time in ns (a state's ``t``; a JSON message's ``t`` field when
+it has one, else the receive time); foxglove-sdk's writer takes none and
+writes the log time (see ``recorder.writer``). The sim time is always in the message.
 
 A recording starts with a ``dbmc.recording`` metadata record; a finished
 file ends with a ``dbmc.counts`` one and the MCAP summary section. A

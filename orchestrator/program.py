@@ -30,7 +30,8 @@ from dbmc.errors import DbmcError
 from dbmc.scenario import Prepared
 from dbmc_io import layout, scenario_args
 from orchestrator import regions
-from orchestrator.swarm import STALL_ROUNDS, STALL_TIMEOUT_S, Options, Outcome, Swarm
+from orchestrator.stall_watch import STALL_ROUNDS, STALL_TIMEOUT_S
+from orchestrator.swarm import Options, Outcome, Swarm
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -114,7 +115,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--serve-web", action="store_true", help="recorder: serve the rerun web viewer")
     # Checked by the recorder (and before the run by dbmc launch): the
     # orchestrator passes them on without importing the recorder.
-    r.add_argument("--writer", metavar="NAME", help="recorder: MCAP writer, foxglove (default) or mcap")
+    r.add_argument(
+        "--writer",
+        metavar="NAME",
+        help="recorder: MCAP writer, numpy (default; foxglove with --foxglove), foxglove or mcap",
+    )
     r.add_argument(
         "--foxglove",
         nargs="?",

@@ -61,7 +61,7 @@ class McapLog:
         self,
         path: Path | None,
         run: str,
-        writer: str = "foxglove",
+        writer: str = "numpy",
         context: foxglove.Context | None = None,
         part: int = 0,
         region: str = "",
@@ -72,7 +72,7 @@ class McapLog:
         schemas |= {name: ("jsonschema", json.dumps(s).encode()) for name, s in SCHEMAS.items()}
         self._w = open_writer(writer, path, schemas, CHUNK_SIZE, LIBRARY, context)
         self._channels: dict[str, Any] = {}
-        self._states: dict[int, Any] = {}  # node index -> its state channel
+        self._states = np.full(0, None, dtype=object)  # node index -> its state channel (None: not yet)
         self._last_flush = time.monotonic()
         self.finished = False
         self._closed = False
@@ -89,7 +89,7 @@ class McapLog:
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 "log_time": "receive time, ns since the Unix epoch",
                 "publish_time": "sim time of the sender, ns (receive time when a message has none)"
-                if writer == "mcap"
+                if writer != "foxglove"
                 else "= log time (foxglove-sdk's writer); the sim time is the message's t",
             },
         )
@@ -143,13 +143,16 @@ class McapLog:
         rec["cdr"] = CDR_LE
         rec["index"], rec["epoch"], rec["round"] = index, epoch, rounds
         rec["t"], rec["x"], rec["e"], rec["aux"] = t, x, e, aux
-        buf = rec.tobytes()
-        datas = [buf[j : j + STATE_SIZE] for j in range(0, len(buf), STATE_SIZE)]
-        known = self._states
-        nodes = index.tolist()
-        chs = [known[i] if i in known else self._state_channel(keys[j], i) for j, i in enumerate(nodes)]
-        pub = [] if self._w.kind == "foxglove" else np.maximum(0, np.rint(t * 1e9)).astype(np.int64).tolist()
-        self._w.write_many(chs, recv_ns, datas, pub)
+        if len(index) and int(index.max()) >= len(self._states):
+            grown = np.full(max(int(index.max()) + 1, 2 * len(self._states)), None, dtype=object)
+            grown[: len(self._states)] = self._states
+            self._states = grown
+        chs = self._states[index]
+        for j in np.flatnonzero(chs == None).tolist():  # noqa: E711 (elementwise: the nodes without a channel yet)
+            i = int(index[j])  # a node twice in the batch gets its channel once
+            chs[j] = self._states[i] if self._states[i] is not None else self._state_channel(keys[j], i)
+        pub = np.maximum(0, np.rint(np.asarray(t, dtype=np.float64) * 1e9)).astype(np.int64)
+        self._w.write_states(chs, recv_ns, rec.tobytes(), STATE_SIZE, pub)
 
     def _state_channel(self, key: str, index: int) -> Any:
         ch = self._states[index] = self.channel(key)

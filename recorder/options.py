@@ -76,8 +76,9 @@ def add_writer_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--writer",
         choices=WRITERS,
-        default="foxglove",
-        help="MCAP writer: foxglove-sdk's native one (default) or the pure-Python mcap package's",
+        help="MCAP writer: numpy, a round's states as records in one pass (the default); foxglove, "
+        "foxglove-sdk's native one (the default with --foxglove, which serves what it logs); or mcap, "
+        "the pure-Python mcap package's",
     )
 
 

@@ -150,8 +150,9 @@ def record(args: argparse.Namespace) -> int:
     out: Path = args.out or Path("out") / default
     if args.foxglove:
         foxglove_address(args.foxglove)
-        if args.writer != "foxglove":
-            raise DbmcError("--foxglove serves what the foxglove writer logs; drop --writer mcap")
+        if args.writer not in (None, "foxglove"):
+            raise DbmcError(f"--foxglove serves what the foxglove writer logs; drop --writer {args.writer}")
+    args.writer = args.writer or ("foxglove" if args.foxglove else "numpy")
     sinks = sinks_from(args, out.with_suffix(".rrd"))
     check_outputs(out, sinks, args.force)
     signals = Signals()

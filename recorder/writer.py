@@ -1,6 +1,9 @@
-"""The two MCAP writers a recording can be written with, behind one interface.
+"""The three MCAP writers a recording can be written with, behind one interface.
 
-- ``foxglove`` (the default): foxglove-sdk's native (Rust) writer,
+- ``numpy`` (the default): ``recorder.bulk_writer``, which makes a batch of
+  states MCAP records in one numpy pass (``write_states``); it writes the
+  publish time it is given (the sender's sim time) and sequence 0.
+- ``foxglove`` (the default with ``--foxglove``): foxglove-sdk's native (Rust) writer,
   ``foxglove.open_mcap``, one ``foxglove.Channel`` per topic, fed bytes (the
   states' CDR, the rest's JSON) through the channel's native ``log`` (the
   Python wrapper's type checks skipped on the hot path). Its channels live in
@@ -10,8 +13,7 @@
   sequence: it writes publish time = log time and numbers each channel's
   messages 1, 2, ...
 - ``mcap``: the pure-Python ``mcap`` package's ``Writer``, the floor the
-  benchmark compares against; it writes the publish time it is given (the
-  sender's sim time) and sequence 0.
+  benchmark compares against; publish time and sequence as ``numpy``'s.
 
 A schema is (schema encoding, data): ``ros2msg`` channels carry ``cdr``
 messages, ``jsonschema`` ones ``json``. Both write zstd chunks of
@@ -28,14 +30,16 @@ from pathlib import Path
 from typing import IO, Any, Protocol
 
 import foxglove
+import numpy as np
 from foxglove.mcap import MCAPWriteOptions
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType
 from mcap.writer import Writer as PyWriter
 
 from dbmc.errors import DbmcError
+from recorder.bulk_writer import BulkWriter
 
-WRITERS = ("foxglove", "mcap")
+WRITERS = ("numpy", "foxglove", "mcap")
 #: A schema's encoding -> its channels' message encoding.
 _MESSAGE_ENCODING = {
     SchemaEncoding.ROS2: MessageEncoding.CDR,
@@ -57,6 +61,12 @@ class Writer(Protocol):
     def write_many(
         self, chs: Sequence[Any], log_ns: int, datas: Sequence[bytes], publish_ns: Sequence[int]
     ) -> None: ...
+
+    def write_states(
+        self, chs: Sequence[Any], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
+    ) -> None:
+        """``len(chs)`` messages of ``size`` bytes, end to end in ``data``."""
+        ...
 
     def metadata(self, name: str, values: dict[str, str]) -> None: ...
 
@@ -111,6 +121,12 @@ class FoxgloveWriter:
         for ch, data in zip(chs, datas, strict=True):
             ch.log(data, log_ns)
 
+    def write_states(
+        self, chs: Sequence[Any], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
+    ) -> None:
+        for j, ch in enumerate(chs):
+            ch.log(data[j * size : (j + 1) * size], log_ns)
+
     def metadata(self, name: str, values: dict[str, str]) -> None:
         if self._w is not None:
             self._w.write_metadata(name, values)
@@ -160,6 +176,13 @@ class PyMcapWriter:
         for ch, data, pub in zip(chs, datas, publish_ns, strict=True):
             add(ch, log_ns, data, pub)
 
+    def write_states(
+        self, chs: Sequence[int], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
+    ) -> None:
+        add = self._w.add_message
+        for j, (ch, pub) in enumerate(zip(chs, publish_ns.tolist(), strict=True)):
+            add(ch, log_ns, data[j * size : (j + 1) * size], pub)
+
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._w.add_metadata(name, values)
 
@@ -176,6 +199,56 @@ class PyMcapWriter:
             self._file.close()
 
 
+class NumpyWriter:
+    """``recorder.bulk_writer``'s writer."""
+
+    kind = "numpy"
+
+    def __init__(self, path: Path, schemas: dict[str, SchemaDef], chunk_size: int, library: str) -> None:
+        try:
+            self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 (closed in finish/abort)
+        except OSError as exc:
+            raise _cannot_write(path, exc) from None
+        self._w = BulkWriter(self._file, chunk_size, library)
+        self._schema_ids = {
+            name: (self._w.schema(name, encoding, data), _MESSAGE_ENCODING[encoding])
+            for name, (encoding, data) in schemas.items()
+        }
+
+    def channel(self, topic: str, schema: str) -> int:
+        sid, encoding = self._schema_ids[schema]
+        return self._w.channel(topic, sid, encoding)
+
+    def write(self, ch: int, log_ns: int, data: bytes, publish_ns: int) -> None:
+        self._w.write(ch, log_ns, data, publish_ns)
+
+    def write_many(
+        self, chs: Sequence[int], log_ns: int, datas: Sequence[bytes], publish_ns: Sequence[int]
+    ) -> None:
+        for ch, data, pub in zip(chs, datas, publish_ns, strict=True):
+            self._w.write(ch, log_ns, data, pub)
+
+    def write_states(
+        self, chs: Sequence[int], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
+    ) -> None:
+        self._w.write_states(np.asarray(chs, np.uint16), log_ns, data, size, publish_ns)
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        self._w.metadata(name, values)
+
+    def flush(self) -> None:
+        self._w.flush()
+
+    def finish(self) -> None:
+        self._w.finish()
+        self._file.close()
+
+    def abort(self) -> None:
+        if not self._file.closed:
+            self._w.abort()
+            self._file.close()
+
+
 def open_writer(
     kind: str,
     path: Path | None,
@@ -186,11 +259,13 @@ def open_writer(
 ) -> Writer:
     """A writer of ``kind`` (one of ``WRITERS``) on ``path``, replacing what is
     there (None: no file, foxglove only); ``library`` names the writing program
-    in the header (the ``mcap`` writer; foxglove-sdk writes its own name there)."""
+    in the header (``numpy``, ``mcap``; foxglove-sdk writes its own name there)."""
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
     if kind == "foxglove":
         return FoxgloveWriter(path, schemas, chunk_size, context or foxglove.Context())
+    if kind == "numpy" and path is not None:
+        return NumpyWriter(path, schemas, chunk_size, library)
     if kind == "mcap" and path is not None:
         return PyMcapWriter(path, schemas, chunk_size, library)
     raise DbmcError(f"--writer {kind!r}: choose one of {', '.join(WRITERS)}")

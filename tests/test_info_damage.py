@@ -75,7 +75,7 @@ def info_of(path: Path, capsys: pytest.CaptureFixture[str], *extra: str) -> tupl
     return code, capsys.readouterr().out
 
 
-@pytest.mark.parametrize("writer", ["mcap", "foxglove"])
+@pytest.mark.parametrize("writer", ["numpy", "mcap", "foxglove"])
 def test_a_whole_recording_has_no_damage_and_exits_0(
     tmp_path: Path, writer: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -86,7 +86,7 @@ def test_a_whole_recording_has_no_damage_and_exits_0(
     assert info.load(path)["recording"]["damage"] == []
 
 
-@pytest.mark.parametrize("writer", ["mcap", "foxglove"])
+@pytest.mark.parametrize("writer", ["numpy", "mcap", "foxglove"])
 def test_flipped_bytes_in_a_chunk_are_found_with_offset_and_rounds(
     tmp_path: Path, writer: str, capsys: pytest.CaptureFixture[str]
 ) -> None:

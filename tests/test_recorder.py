@@ -556,7 +556,7 @@ def test_user_mistakes_get_clear_errors(
         assert why in line, line
 
 
-@pytest.mark.parametrize("writer", ["foxglove", "mcap"])
+@pytest.mark.parametrize("writer", ["numpy", "foxglove", "mcap"])
 def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path, writer: str) -> None:
     """``Recorder.on_samples`` (the recorder's loop) and ``on_sample`` per message give
     the same MCAP messages, counts and live rounds, across a truth change, states
@@ -620,7 +620,7 @@ def test_batched_handling_writes_what_one_by_one_handling_writes(tmp_path: Path,
         (pt, lt, float(s))
         for (t, _, pt, lt), s in zip((m for m in one if "/state/" in m[0]), decoded["t"], strict=True)
     ]
-    if writer == "mcap":
+    if writer != "foxglove":
         assert all(pt == round(st * 1e9) for pt, _, st in pub)  # the sender's sim time
     else:
         assert all(pt == lt for pt, lt, _ in pub)  # foxglove-sdk: publish time = log time

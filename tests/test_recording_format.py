@@ -64,7 +64,7 @@ def record(
     return path
 
 
-@pytest.mark.parametrize("writer", ["foxglove", "mcap"])
+@pytest.mark.parametrize("writer", ["numpy", "foxglove", "mcap"])
 def test_every_state_decodes_with_the_official_decoder_as_the_reader_reads_it(
     tmp_path: Path, feed: Feed, writer: str
 ) -> None:
