@@ -22,7 +22,7 @@ MIN_BATCH = 8
 
 def decode(datas: list[bytes]) -> np.ndarray | None:
     """The records of a batch if every message is valid, else None."""
-    if len(datas) < MIN_BATCH or any(len(d) != wire.SIZE for d in datas):
+    if len(datas) < MIN_BATCH or set(map(len, datas)) != {wire.SIZE}:
         return None
     rec, ok = wire.decode_many(b"".join(datas))
     return rec if ok.all() else None

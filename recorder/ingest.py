@@ -5,6 +5,7 @@ written as ``recorder/errors`` (``log_errors``)."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from typing import Any
@@ -192,7 +193,7 @@ class Recorder:
         self.last_message = time.monotonic()
         if self.cpu_first is None:
             self.cpu_first = time.process_time()
-        idx = [self.key_index.get(k, -1) for k in keys_]
+        idx = list(map(self.key_index.get, keys_, itertools.repeat(-1)))
         j, n = 0, len(keys_)
         while j < n:
             if idx[j] < 0:
