@@ -24,7 +24,9 @@
      fails);
    - a dead host may rejoin once the kill took effect
      (``orchestrator.rejoin_protocol``);
-   - a digest missing while its host is alive is asked for again.
+   - a digest missing while its host is alive is asked for again;
+   - rounds that stopped coming fail the run, naming what is missing
+     (``orchestrator.stall_watch``).
 4. Collect the hosts' stats, publish ``ctrl/stop`` (``published``: every
    state any incarnation of a host sent, one that never sent its stats
    counted by what was seen of it), wait for the recorder (``ctrl/stop``
@@ -70,6 +72,7 @@ from orchestrator.recorder_watch import RecorderWatch
 from orchestrator.regions import Recorders, Region
 from orchestrator.rejoin_protocol import RejoinProtocol
 from orchestrator.router import RouterWatch
+from orchestrator.stall_watch import STALL_TIMEOUT_S, StallWatch
 from orchestrator.timeline import Timeline
 
 #: After a host's token vanishes, the orchestrator waits TOKEN_GRACE_S for its
@@ -77,17 +80,6 @@ from orchestrator.timeline import Timeline
 #: is dead at once. So a dead host is detected within TOKEN_GRACE_S + CHECK_S
 #: of its token's loss (docs/faults.md: 2 s).
 CHECK_S = 0.1
-#: Once every host has sent its stats, rounds still missing after this long
-#: are lost for good.
-STALL_S = 5.0
-#: A lockstep run with every host alive that completes no round for this
-#: long (``--stall-timeout``), or for ``STALL_ROUNDS`` times its slowest
-#: round so far if that is longer, waits for states that will never come
-#: (lost on a link between routers that closed, docs/scale.md): it fails,
-#: naming the round, instead of waiting for ever. Not while the router is
-#: away or a host rejoins.
-STALL_TIMEOUT_S = 120.0
-STALL_ROUNDS = 20
 
 
 @dataclass
@@ -313,8 +305,9 @@ class Swarm:
         router and the recorder every CHECK_S."""
         col, rounds, progress = self.collector, self.p.rounds, self.opts.progress
         last_check = 0.0
-        progressed = time.monotonic()
-        slowest = 0.0  # the longest wait for a round so far
+        stalls = StallWatch(
+            self.p, col, self.roster, self.router, self.rejoins, self.opts.stall_timeout, time.monotonic()
+        )
         self.rejoins.following = True
         while not col.done:
             before = col.next
@@ -322,8 +315,7 @@ class Swarm:
                 time.sleep(POLL_S)
             now = time.monotonic()
             if col.next != before:
-                slowest = max(slowest, (now - progressed) / (col.next - before))
-                progressed = now
+                stalls.progressed(now, col.next - before)
             if now - last_check > CHECK_S:
                 last_check = now
                 self._pump(0)
@@ -334,9 +326,8 @@ class Swarm:
                 self.rejoins.restart_dead()
                 if not self.router.away:  # what a router outage lost is asked for once it is back
                     skip = set(self.roster.failures) | set(self.roster.lost)
-                    self.timeline.take(self.follow.refetch(now, progressed, skip))
-                self._check_stalled(now - progressed)
-                self._check_stuck(now - progressed, slowest)
+                    self.timeline.take(self.follow.refetch(now, stalls.at, skip))
+                stalls.check(now)
                 if progress is not None:
                     progress(col.next, rounds + 1)
         self.rejoins.following = False
@@ -348,39 +339,6 @@ class Swarm:
     def _check_hosts(self, started: bool) -> None:
         keep_going = self.opts.on_host_failure == "continue"
         self.roster.check(started, TOKEN_GRACE_S, keep_going, self.deaths.died)
-
-    def _check_stalled(self, idle: float) -> None:
-        """Fail, naming what is missing, if every host has finished but some
-        rounds never arrived."""
-        if not self.roster.finished() or idle < STALL_S:
-            return
-        col = self.collector
-        raise SwarmFailed(
-            f"every agent host finished, but {col.missing(list(self.p.topo.ids))}; "
-            f"collector dropped {dict(col.dropped)}; stats from {sorted(self.roster.stats)}"
-        )
-
-    def _check_stuck(self, idle: float, slowest: float) -> None:
-        """Fail a lockstep run that completed no round for the stall timeout
-        (or ``STALL_ROUNDS`` of its slowest rounds) while every host is alive."""
-        limit = max(self.opts.stall_timeout, STALL_ROUNDS * slowest)
-        if (
-            idle < limit
-            or self.p.scenario.run.clock != "lockstep"
-            or self.router.away
-            or self.rejoins.rejoining
-        ):
-            return
-        roster = self.roster
-        if roster.finished() or not all(h in roster.alive for h in roster.live()):
-            return  # _check_stalled's case, or a host's death being settled
-        col = self.collector
-        raise SwarmFailed(
-            f"no round completed for {idle:.0f} s with every agent host alive "
-            f"({col.missing(list(self.p.topo.ids))}; {self.p.rounds} rounds): the lockstep hosts wait for "
-            f"states that will not come (lost on a link that closed, e.g. between two routers: "
-            f"docs/scale.md); --stall-timeout S waits longer (now {self.opts.stall_timeout:g} s)"
-        )
 
     def _collect_stats(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
