@@ -173,11 +173,56 @@ class List(Spec):
             raise MessageError(path, f"{v!r:.40} is not a list")
         if len(v) > self.max_len:
             raise MessageError(path, f"{len(v)} items, more than {self.max_len}")
+        if isinstance(self.item, Row) and len(v) >= _BULK_ROWS:
+            rows = _number_rows(self.item, v)
+            if rows is not None:
+                return rows
         read = self.item.read
         return tuple([read(x, f"{path}[{i}]") for i, x in enumerate(v)])
 
     def write(self, v: Any) -> list[Any]:
-        return list(v) if self.item.as_is else [self.item.write(x) for x in v]
+        if self.item.as_is:
+            return list(v)
+        if isinstance(self.item, Row) and all(s.as_is for s in self.item.items):
+            return [list(x) for x in v]  # what Row.write makes of each, without a call per item
+        return [self.item.write(x) for x in v]
+
+
+#: From this many rows on, a list of number rows is checked a column at a time.
+_BULK_ROWS = 256
+
+
+def _number_rows(row: Row, v: list[Any]) -> tuple[tuple[Any, ...], ...] | None:
+    """The rows of ``v`` as tuples when every one is what ``row`` reads (each
+    of its items an ``Int`` or a ``Float`` without NaN), checked a column at a
+    time with numpy (the 1.1 million edges of a 100,000-node description took
+    6 s row by row); None when ``row`` is not such a row or some row is not
+    right, for the row-by-row read to name the first that is not."""
+    k = len(row.items)
+    if not all(type(s) is Int or (type(s) is Float and not s.nan) for s in row.items):
+        return None
+    if not all(type(x) is list and len(x) == k for x in v):
+        return None
+    cols = list(zip(*v, strict=True))
+    for c, (s, col) in enumerate(zip(row.items, cols, strict=True)):
+        kinds = set(map(type, col))
+        if type(s) is Int:
+            if kinds != {int}:
+                return None
+            a = np.array(col, dtype=object if max(col) > MAX_INT or min(col) < -MAX_INT else np.int64)
+            if a.dtype == object or a.min() < s.lo or a.max() > s.hi:
+                return None
+        else:
+            if not kinds <= {int, float}:
+                return None
+            if int in kinds and any(type(x) is int and abs(x) > MAX_INT for x in col):
+                return None
+            a = np.asarray(col, dtype=np.float64)
+            if not np.isfinite(a).all() or a.min() < s.lo or a.max() > s.hi:
+                return None
+            if int in kinds:
+                cols[c] = tuple(map(float, col))  # as Float.read returns them
+    return tuple(zip(*cols, strict=True))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,6 +36,8 @@ import itertools
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
+import numpy as np
+
 from dbmc.codec import (
     MAX_INT,
     MAX_ITEMS,
@@ -143,7 +145,12 @@ class RunDescription(Message, what="run description", head={"format": FORMAT}):
         unknown = set(self.sources) - set(self.ids)
         if unknown:
             raise MessageError(join(path, "sources"), f"not nodes of the run: {', '.join(sorted(unknown))}")
-        for k, (i, j, _) in enumerate(self.edges):
+        if not self.edges:
+            return
+        ends = np.array([e[:2] for e in self.edges], dtype=np.int64)
+        bad = np.flatnonzero((ends >= n).any(axis=1) | (ends[:, 0] >= ends[:, 1]))
+        for k in bad[:1].tolist():  # the first, named as a loop over them would
+            i, j, _ = self.edges[k]
             where = join(join(path, "edges"), k)
             for end, v in enumerate((i, j)):
                 if v >= n:

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import itertools
 import json
+import math
 from typing import Any
 
 import pytest
@@ -331,3 +332,52 @@ def test_anything_else_raises_only_message_error(cls: type) -> None:
             cls.decode(data)
 
     check()
+
+
+def big_description(n_edges: int = 600) -> dict[str, Any]:
+    """A run description of 1,000 nodes and ``n_edges`` edges (past
+    ``codec._BULK_ROWS``: read a column at a time), as its JSON object."""
+    obj = example(m.RunDescription)
+    obj["ids"] = [f"n{i}" for i in range(1000)]
+    obj["positions"] = None
+    obj["sources"], obj["timeline"] = ["n0"], []
+    obj["edges"] = [[i, i + 1 + i % 7, 0.5 + i / 1000] for i in range(n_edges)]
+    return obj
+
+
+@pytest.mark.parametrize(
+    ("row", "field"),
+    [
+        ([3, True, 1.0], "edges[300][1]"),  # a bool is no integer
+        ([3, 4.0, 1.0], "edges[300][1]"),  # nor is a float
+        ([3, 2000, 1.0], "edges[300][1]"),  # outside the nodes
+        ([-1, 4, 1.0], "edges[300][0]"),
+        ([3, 4, -1.0], "edges[300][2]"),  # a negative weight
+        ([3, 4, "1"], "edges[300][2]"),
+        ([3, 4, None], "edges[300][2]"),
+        ([3, 4, 2**70], "edges[300][2]"),  # too large
+        ([3, 4, math.nan], "edges[300][2]"),  # JSON's NaN, which Python's json reads
+        ([3, 4, math.inf], "edges[300][2]"),
+        ([3, 4], "edges[300]"),  # not three items
+        ({"i": 3}, "edges[300]"),
+        ([4, 3, 1.0], "edges[300]"),  # not i < j: the description's own check
+    ],
+)
+def test_many_edges_read_a_column_at_a_time_name_the_first_bad_one_as_row_by_row(
+    row: list[Any], field: str
+) -> None:
+    obj = big_description()
+    obj["edges"][300] = row
+    if row not in ([3, 2000, 1.0], [4, 3, 1.0]):  # those two are the description's check, past the codec
+        assert codec._number_rows(m._EDGE, obj["edges"]) is None  # left to the row-by-row read
+    assert raises_on(m.RunDescription, json.dumps(obj).encode()).field == field
+
+
+def test_many_edges_read_a_column_at_a_time_are_what_row_by_row_reads() -> None:
+    obj = big_description()
+    obj["edges"][10] = [10, 11, 2]  # an integer weight is read as a float
+    got = m.RunDescription.decode(json.dumps(obj).encode())
+    want = tuple(codec.Row.read(codec.List(m._EDGE).item, e, "e") for e in obj["edges"])
+    assert got.edges == want and type(got.edges[10][2]) is float
+    assert codec._number_rows(m._EDGE, obj["edges"]) == want  # the column-at-a-time read took them
+    assert m.RunDescription.decode(got.encode()) == got
