@@ -16,7 +16,7 @@
   benchmark compares against; publish time and sequence as ``numpy``'s.
 
 A schema is (schema encoding, data): ``ros2msg`` channels carry ``cdr``
-messages, ``jsonschema`` ones ``json``. Both write zstd chunks of
+messages, ``jsonschema`` ones ``json``. All three write zstd chunks of
 ``chunk_size`` uncompressed bytes, a message index after each chunk, the
 summary section (schemas, channels, statistics, chunk and metadata indexes)
 on ``finish``; ``flush`` closes the open chunk
@@ -57,10 +57,6 @@ class Writer(Protocol):
     def channel(self, topic: str, schema: str) -> Any: ...
 
     def write(self, ch: Any, log_ns: int, data: bytes, publish_ns: int) -> None: ...
-
-    def write_many(
-        self, chs: Sequence[Any], log_ns: int, datas: Sequence[bytes], publish_ns: Sequence[int]
-    ) -> None: ...
 
     def write_states(
         self, chs: Sequence[Any], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
@@ -115,12 +111,6 @@ class FoxgloveWriter:
     def write(self, ch: Any, log_ns: int, data: bytes, publish_ns: int) -> None:
         ch.log(data, log_ns)
 
-    def write_many(
-        self, chs: Sequence[Any], log_ns: int, datas: Sequence[bytes], publish_ns: Sequence[int]
-    ) -> None:
-        for ch, data in zip(chs, datas, strict=True):
-            ch.log(data, log_ns)
-
     def write_states(
         self, chs: Sequence[Any], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
     ) -> None:
@@ -169,13 +159,6 @@ class PyMcapWriter:
     def write(self, ch: int, log_ns: int, data: bytes, publish_ns: int) -> None:
         self._w.add_message(ch, log_ns, data, publish_ns)
 
-    def write_many(
-        self, chs: Sequence[int], log_ns: int, datas: Sequence[bytes], publish_ns: Sequence[int]
-    ) -> None:
-        add = self._w.add_message
-        for ch, data, pub in zip(chs, datas, publish_ns, strict=True):
-            add(ch, log_ns, data, pub)
-
     def write_states(
         self, chs: Sequence[int], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
     ) -> None:
@@ -221,12 +204,6 @@ class NumpyWriter:
 
     def write(self, ch: int, log_ns: int, data: bytes, publish_ns: int) -> None:
         self._w.write(ch, log_ns, data, publish_ns)
-
-    def write_many(
-        self, chs: Sequence[int], log_ns: int, datas: Sequence[bytes], publish_ns: Sequence[int]
-    ) -> None:
-        for ch, data, pub in zip(chs, datas, publish_ns, strict=True):
-            self._w.write(ch, log_ns, data, pub)
 
     def write_states(
         self, chs: Sequence[int], log_ns: int, data: bytes, size: int, publish_ns: np.ndarray
