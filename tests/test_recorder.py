@@ -140,8 +140,8 @@ def states_by_round(path: Path, n: int, rounds: int) -> tuple[np.ndarray, dict[s
                 assert seen["topics"].setdefault(d.index, channel.topic) == channel.topic
                 assert np.isnan(x[d.round, d.index]), "duplicate state"
                 x[d.round, d.index] = d.x
-                # foxglove-sdk's writer takes no publish time: it writes the log time.
-                seen["publish_ok"] &= message.publish_time == message.log_time
+                # The default (numpy) writer's publish time is the sender's sim time.
+                seen["publish_ok"] &= message.publish_time == round(d.t * 1e9)
                 seen["e"].append((d.round, d.index, d.x, d.e))
     return x, seen
 
@@ -174,7 +174,7 @@ def test_round_trip_reproduces_the_published_trajectory(recorded: dict[str, Any]
     p, feed = recorded["p"], recorded["feed"]
     x, seen = states_by_round(recorded["out"], p.topo.n, p.rounds)
     np.testing.assert_array_equal(x, feed.x)  # every state, bit for bit
-    assert seen["publish_ok"], "publish time is the log time (foxglove-sdk's writer)"
+    assert seen["publish_ok"], "publish time is the state's sim time (the numpy writer)"
     assert seen["encodings"] == {
         (SchemaEncoding.ROS2, MessageEncoding.CDR),
         (SchemaEncoding.JSONSchema, MessageEncoding.JSON),
