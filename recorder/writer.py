@@ -78,6 +78,14 @@ def _cannot_write(path: Path, exc: Exception) -> DbmcError:
     return DbmcError(f"cannot write the recording {path}: {why}; choose a writable --out path")
 
 
+def _create(path: Path) -> IO[bytes]:
+    """``path`` opened for writing, replacing what is there (closed by the writer's finish or abort)."""
+    try:
+        return open(path, "wb")
+    except OSError as exc:
+        raise _cannot_write(path, exc) from None
+
+
 class FoxgloveWriter:
     """foxglove-sdk's writer; ``context`` is the one a live server may share.
     Without a ``path`` there is no file: the channels feed the context's
@@ -141,10 +149,7 @@ class PyMcapWriter:
     kind = "mcap"
 
     def __init__(self, path: Path, schemas: dict[str, SchemaDef], chunk_size: int, library: str) -> None:
-        try:
-            self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 (closed in finish/abort)
-        except OSError as exc:
-            raise _cannot_write(path, exc) from None
+        self._file = _create(path)
         self._w = PyWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="", library=library)
         self._schema_ids = {
@@ -188,10 +193,7 @@ class NumpyWriter:
     kind = "numpy"
 
     def __init__(self, path: Path, schemas: dict[str, SchemaDef], chunk_size: int, library: str) -> None:
-        try:
-            self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 (closed in finish/abort)
-        except OSError as exc:
-            raise _cannot_write(path, exc) from None
+        self._file = _create(path)
         self._w = BulkWriter(self._file, chunk_size, library)
         self._schema_ids = {
             name: (self._w.schema(name, encoding, data), _MESSAGE_ENCODING[encoding])
