@@ -23,7 +23,7 @@ install: $(STAMP)
 # The summary is printed once, by launch (dbmc info OUT/demo.mcap would print
 # it again from the recording); then the files and how to look at them.
 demo: $(STAMP)
-	@echo "make demo: the paper's PPT run as a real swarm (500 agents, one host process per core, about 2 minutes)"
+	@echo "make demo: the paper's PPT run as a real swarm (500 agents, one host process per core, about a minute on 2 cores)"
 	@$(BIN)/dbmc launch --force --run-id demo --out $(OUT)/demo.npz --plot $(OUT)/demo.png \
 		--record $(OUT)/demo.mcap --rrd $(OUT)/demo.rrd
 	@echo ""
