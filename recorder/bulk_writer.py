@@ -1,10 +1,10 @@
 """The ``numpy`` MCAP writer: a round's states become MCAP records in one
 numpy pass, not one call per message.
 
-foxglove-sdk's writer takes one ``Channel.log`` call per message, measured at
-about 8-10 µs each with 4,000 state channels (``python -m bench recorder``,
-``writer_msgs``): at 8,000 agents across the router line that was half of
-each regional recorder's CPU. Here a batch of fixed-size states is one
+foxglove-sdk's writer takes one ``Channel.log`` call per message: about 3 µs
+each with 500 state channels (``python -m bench recorder``, ``writer_msgs``),
+about 10 with 4,000, a third to a half of a regional recorder's Python time
+at 8,000-32,000 agents across the router line (docs/scale.md). Here a batch of fixed-size states is one
 structured array of Message records (opcode, length, channel id, sequence,
 log time, publish time, the ``STATE_SIZE`` bytes), appended to the open chunk
 as bytes; the chunk's Message Index records are built from the same arrays.
