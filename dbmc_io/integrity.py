@@ -35,10 +35,11 @@ from typing import Any
 import numpy as np
 import zstandard
 from mcap.opcode import Opcode
+from mcap.writer import MCAP0_MAGIC
 
 from dbmc_io.layout import STATE_DTYPE, STATE_SCHEMA, STATE_SIZE, is_state
 
-_MAGIC = b"\x89MCAP0\r\n"
+_MAGIC = MCAP0_MAGIC
 #: The footer record: opcode, length, summary start, summary offset start, summary CRC.
 _FOOTER = struct.Struct("<BQQQI")
 _KNOWN_OPCODES = {int(op) for op in Opcode}

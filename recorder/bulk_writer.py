@@ -29,23 +29,9 @@ from typing import IO
 
 import numpy as np
 import zstandard
+from mcap.opcode import Opcode
+from mcap.writer import MCAP0_MAGIC as MAGIC
 
-MAGIC = b"\x89MCAP0\r\n"
-_OP = {
-    "header": 0x01,
-    "footer": 0x02,
-    "schema": 0x03,
-    "channel": 0x04,
-    "message": 0x05,
-    "chunk": 0x06,
-    "message_index": 0x07,
-    "chunk_index": 0x08,
-    "statistics": 0x0B,
-    "metadata": 0x0C,
-    "metadata_index": 0x0D,
-    "summary_offset": 0x0E,
-    "data_end": 0x0F,
-}
 #: A Message record's fixed part: opcode, length, channel id, sequence, log time, publish time.
 _MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8
 _ZSTD_LEVEL = 3
@@ -65,8 +51,8 @@ def _map(pairs: dict[str, str]) -> bytes:
     return struct.pack("<I", len(body)) + body
 
 
-def _record(op: str, body: bytes) -> bytes:
-    return struct.pack("<BQ", _OP[op], len(body)) + body
+def _record(op: Opcode, body: bytes) -> bytes:
+    return struct.pack("<BQ", op, len(body)) + body
 
 
 def _message_dtype(size: int) -> np.dtype:
@@ -106,18 +92,17 @@ class BulkWriter:
         self._meta_index: list[bytes] = []
         self._chunk_index: list[bytes] = []
         self._counts = np.zeros(1 << 16, np.uint64)  # messages per channel id
-        self._messages = 0
-        self._span: tuple[int, int] | None = None  # log times of the file's first and last message
+        self._spans: list[tuple[int, int]] = []  # each chunk's first and last log time, if it holds messages
         self._dtypes: dict[int, np.dtype] = {}
         self._parts: list[bytes] = []  # the open chunk's records
         self._len = 0
         self._idx: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # its messages: channel, log, offset
-        self._out(MAGIC + _record("header", _s("") + _s(library)))
+        self._out(MAGIC + _record(Opcode.HEADER, _s("") + _s(library)))
 
     # -- the data section ---------------------------------------------------------
     def schema(self, name: str, encoding: str, data: bytes) -> int:
         sid = len(self._schemas) + 1
-        rec = _record("schema", struct.pack("<H", sid) + _s(name) + _s(encoding) + _b(data))
+        rec = _record(Opcode.SCHEMA, struct.pack("<H", sid) + _s(name) + _s(encoding) + _b(data))
         self._schemas.append(rec)
         self._add(rec)
         return sid
@@ -127,14 +112,14 @@ class BulkWriter:
         if cid > 0xFFFF:
             raise ValueError(f"an MCAP file holds at most 65,535 channels; {topic} would be one more")
         body = struct.pack("<HH", cid, schema_id) + _s(topic) + _s(message_encoding) + _map({})
-        rec = _record("channel", body)
+        rec = _record(Opcode.CHANNEL, body)
         self._channels.append(rec)
         self._add(rec)
         return cid
 
     def write(self, ch: int, log_ns: int, data: bytes, publish_ns: int) -> None:
         length = _MESSAGE_HEAD - 9 + len(data)
-        head = struct.pack("<BQHIQQ", _OP["message"], length, ch, 0, log_ns, publish_ns)
+        head = struct.pack("<BQHIQQ", Opcode.MESSAGE, length, ch, 0, log_ns, publish_ns)
         at = np.array([self._len], np.uint64)
         self._add(head + data, (np.array([ch], np.uint16), np.array([log_ns], np.uint64), at))
 
@@ -149,7 +134,7 @@ class BulkWriter:
             return
         dt = self._dtypes.get(size) or self._dtypes.setdefault(size, _message_dtype(size))
         rec = np.empty(n, dt)
-        rec["op"] = _OP["message"]
+        rec["op"] = Opcode.MESSAGE
         rec["len"] = _MESSAGE_HEAD - 9 + size
         rec["ch"] = chs
         rec["seq"] = 0
@@ -160,8 +145,10 @@ class BulkWriter:
         self._add(rec.tobytes(), (np.asarray(chs, np.uint16), np.full(n, log_ns, np.uint64), at))
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
-        rec = _record("metadata", _s(name) + _map(values))
-        self._meta_index.append(_record("metadata_index", struct.pack("<QQ", self._pos, len(rec)) + _s(name)))
+        rec = _record(Opcode.METADATA, _s(name) + _map(values))
+        self._meta_index.append(
+            _record(Opcode.METADATA_INDEX, struct.pack("<QQ", self._pos, len(rec)) + _s(name))
+        )
         self._out(rec)
 
     def flush(self) -> None:
@@ -172,25 +159,25 @@ class BulkWriter:
     def finish(self) -> None:
         """Data End, the summary and the footer: the file is complete."""
         self._close_chunk()
-        self._out(_record("data_end", struct.pack("<I", 0)))
+        self._out(_record(Opcode.DATA_END, struct.pack("<I", 0)))
         start = self._pos
         groups = [
-            ("schema", b"".join(self._schemas)),
-            ("channel", b"".join(self._channels)),
-            ("statistics", self._statistics()),
-            ("chunk_index", b"".join(self._chunk_index)),
-            ("metadata_index", b"".join(self._meta_index)),
+            (Opcode.SCHEMA, b"".join(self._schemas)),
+            (Opcode.CHANNEL, b"".join(self._channels)),
+            (Opcode.STATISTICS, self._statistics()),
+            (Opcode.CHUNK_INDEX, b"".join(self._chunk_index)),
+            (Opcode.METADATA_INDEX, b"".join(self._meta_index)),
         ]
         summary, offsets = bytearray(), bytearray()
         for op, body in groups:
             if body:
                 offsets += _record(
-                    "summary_offset", struct.pack("<BQQ", _OP[op], start + len(summary), len(body))
+                    Opcode.SUMMARY_OFFSET, struct.pack("<BQQ", op, start + len(summary), len(body))
                 )
                 summary += body
         offsets_at = start + len(summary)
         # The summary CRC covers the summary section, its offsets and the footer up to the CRC itself.
-        summary += offsets + struct.pack("<BQQQ", _OP["footer"], 8 + 8 + 4, start, offsets_at)
+        summary += offsets + struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, start, offsets_at)
         self._out(bytes(summary) + struct.pack("<I", zlib.crc32(summary)) + MAGIC)
         self._f.flush()
 
@@ -208,10 +195,6 @@ class BulkWriter:
         self._len += len(data)
         if messages is not None:
             self._idx.append(messages)
-            logs = messages[1]
-            self._messages += len(logs)
-            lo, hi = int(logs.min()), int(logs.max())
-            self._span = (lo, hi) if self._span is None else (min(self._span[0], lo), max(self._span[1], hi))
         if self._len >= self._chunk_size:
             self._close_chunk()
 
@@ -224,12 +207,13 @@ class BulkWriter:
             logs = np.concatenate([lg for _, lg, _ in self._idx])
             at = np.concatenate([a for _, _, a in self._idx])
             start, end = int(logs.min()), int(logs.max())
+            self._spans.append((start, end))
         else:
             chs, logs, at = np.zeros(0, np.uint16), np.zeros(0, np.uint64), np.zeros(0, np.uint64)
             start = end = 0
         compressed = self._zstd.compress(records)
         body = struct.pack("<QQQI", start, end, len(records), zlib.crc32(records)) + _s("zstd")
-        chunk = _record("chunk", body + struct.pack("<Q", len(compressed)) + compressed)
+        chunk = _record(Opcode.CHUNK, body + struct.pack("<Q", len(compressed)) + compressed)
         chunk_at = self._pos
         self._parts, self._len, self._idx = [], 0, []
         self._out(chunk)
@@ -239,7 +223,7 @@ class BulkWriter:
         self._counts += np.bincount(chs, minlength=len(self._counts)).astype(np.uint64)
         self._chunk_index.append(
             _record(
-                "chunk_index",
+                Opcode.CHUNK_INDEX,
                 struct.pack("<QQQQ", start, end, chunk_at, len(chunk))
                 + struct.pack("<I", offsets.nbytes)
                 + offsets.tobytes()
@@ -263,12 +247,12 @@ class BulkWriter:
         offsets["ch"] = uniq
         if (counts == 1).all():  # a message per channel (the usual chunk): one record array
             one = np.empty(len(uniq), _INDEX_ONE)
-            one["op"], one["len"], one["ch"], one["alen"] = _OP["message_index"], 2 + 4 + 16, uniq, 16
+            one["op"], one["len"], one["ch"], one["alen"] = Opcode.MESSAGE_INDEX, 2 + 4 + 16, uniq, 16
             one["log"], one["off"] = logs, at
             offsets["off"] = index_at + np.arange(len(uniq), dtype=np.uint64) * np.uint64(_INDEX_ONE.itemsize)
             return one.tobytes(), offsets
         head = np.empty(len(uniq), _INDEX_HEAD)
-        head["op"], head["ch"] = _OP["message_index"], uniq
+        head["op"], head["ch"] = Opcode.MESSAGE_INDEX, uniq
         head["alen"] = counts * _INDEX_PAIR.itemsize
         head["len"] = 2 + 4 + head["alen"]
         sizes = _INDEX_HEAD.itemsize + counts * _INDEX_PAIR.itemsize
@@ -289,10 +273,11 @@ class BulkWriter:
         used = np.flatnonzero(self._counts)
         counts = np.empty(len(used), _CHANNEL_COUNT)
         counts["ch"], counts["n"] = used, self._counts[used]
-        lo, hi = self._span or (0, 0)
+        lo = min((a for a, _ in self._spans), default=0)
+        hi = max((b for _, b in self._spans), default=0)
         body = struct.pack(
             "<QHIIIIQQ",
-            self._messages,
+            int(self._counts.sum()),
             len(self._schemas),
             len(self._channels),
             0,
@@ -301,7 +286,7 @@ class BulkWriter:
             lo,
             hi,
         )
-        return _record("statistics", body + struct.pack("<I", counts.nbytes) + counts.tobytes())
+        return _record(Opcode.STATISTICS, body + struct.pack("<I", counts.nbytes) + counts.tobytes())
 
     # -- the file -----------------------------------------------------------------
     def _out(self, data: bytes) -> None:
