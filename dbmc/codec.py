@@ -209,8 +209,11 @@ def _number_rows(row: Row, v: list[Any]) -> tuple[tuple[Any, ...], ...] | None:
         if type(s) is Int:
             if kinds != {int}:
                 return None
-            a = np.array(col, dtype=object if max(col) > MAX_INT or min(col) < -MAX_INT else np.int64)
-            if a.dtype == object or a.min() < s.lo or a.max() > s.hi:
+            try:
+                a = np.array(col, dtype=np.int64)
+            except OverflowError:  # past int64, so past any Int's bounds
+                return None
+            if a.min() < s.lo or a.max() > s.hi:
                 return None
         else:
             if not kinds <= {int, float}:

@@ -352,6 +352,7 @@ def big_description(n_edges: int = 600) -> dict[str, Any]:
         ([3, 4.0, 1.0], "edges[300][1]"),  # nor is a float
         ([3, 2000, 1.0], "edges[300][1]"),  # outside the nodes
         ([-1, 4, 1.0], "edges[300][0]"),
+        ([2**70, 4, 1.0], "edges[300][0]"),  # past int64
         ([3, 4, -1.0], "edges[300][2]"),  # a negative weight
         ([3, 4, "1"], "edges[300][2]"),
         ([3, 4, None], "edges[300][2]"),
